@@ -1,0 +1,1 @@
+//! JSON Schema → regex (placeholder module; the compiler lands with the decoding engine).

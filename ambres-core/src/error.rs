@@ -1,0 +1,219 @@
+//! The one error type of ambres.
+//!
+//! Every variant is something a caller can act on. Backends keep private error enums and map them into
+//! [`Error`]; no backend type appears here.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// A boxed error source, kept for `Error::source()` chains.
+pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// The result type of ambres.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Everything that can go wrong in ambres.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// The backend or component cannot do what was asked (for example images on a text-only model).
+    #[error("unsupported: {what}")]
+    Unsupported {
+        /// What was asked for.
+        what: String,
+    },
+
+    /// The JSON Schema is not valid JSON Schema, or not valid JSON at all.
+    #[error("invalid schema at `{pointer}`: {reason}")]
+    InvalidSchema {
+        /// JSON pointer of the offending part of the schema (`""` for the root).
+        pointer: String,
+        /// What is wrong.
+        reason: String,
+    },
+
+    /// The schema uses a keyword that would change which instances are valid and that the compiler does not
+    /// support. It is refused instead of silently ignored.
+    #[error("unsupported schema keyword `{keyword}` at `{pointer}`")]
+    UnsupportedSchemaKeyword {
+        /// The keyword, e.g. `uniqueItems`.
+        keyword: String,
+        /// JSON pointer of the schema object holding it.
+        pointer: String,
+    },
+
+    /// A documented resource limit of the decoding engine was exceeded (recursion depth, regex size, DFA
+    /// states, index size).
+    #[error("limit `{limit}` exceeded: {detail}")]
+    LimitExceeded {
+        /// Name of the limit, as in [`crate::decoding::CompileOptions`].
+        limit: &'static str,
+        /// What exceeded it, with the numbers.
+        detail: String,
+    },
+
+    /// A regular expression (given directly or produced from a schema) could not be compiled.
+    #[error("invalid regex: {reason}")]
+    InvalidRegex {
+        /// What the regex engine said.
+        reason: String,
+    },
+
+    /// A vocabulary could not be built or does not fit the request (missing EOS, bad tokenizer file, …).
+    #[error("vocabulary: {reason}")]
+    Vocabulary {
+        /// What is wrong.
+        reason: String,
+    },
+
+    /// A token was fed to a guide that does not allow it in its current state.
+    #[error("token {token} is not allowed in the current decoding state")]
+    TokenRejected {
+        /// The rejected token id.
+        token: u32,
+    },
+
+    /// A model reply does not validate against the schema it was asked for. Carries the raw text.
+    #[error("reply violates its schema: {reason}; raw reply: {raw:?}")]
+    SchemaViolation {
+        /// The raw text the model or server produced.
+        raw: String,
+        /// Why it is invalid.
+        reason: String,
+    },
+
+    /// Model text that should be in a known format (JSON, Molmo points) could not be parsed.
+    #[error("malformed model output: {reason}; text: {text:?}")]
+    MalformedOutput {
+        /// The text.
+        text: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+
+    /// The model or backend failed while running.
+    #[error("{backend} backend: {message}")]
+    Model {
+        /// Which backend (e.g. `llama-cpp`).
+        backend: &'static str,
+        /// What happened.
+        message: String,
+        /// The underlying error, if any.
+        #[source]
+        source: Option<BoxError>,
+    },
+
+    /// A model file is missing, unreadable or of the wrong kind.
+    #[error("model file {}: {reason}", path.display())]
+    ModelFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+
+    /// An image could not be decoded or is unsupported.
+    #[error("image: {reason}")]
+    Image {
+        /// What is wrong.
+        reason: String,
+        /// The decoder's error, if any.
+        #[source]
+        source: Option<BoxError>,
+    },
+
+    /// An operation did not finish in time.
+    #[error("timed out after {after:?}: {what}")]
+    Timeout {
+        /// What timed out.
+        what: String,
+        /// The limit that was hit.
+        after: Duration,
+    },
+
+    /// A remote server answered with an error or could not be reached. Never carries credentials.
+    #[error("remote: {message}")]
+    Remote {
+        /// HTTP status, when the server answered.
+        status: Option<u16>,
+        /// What happened, including the server's own message when it sent one.
+        message: String,
+        /// The underlying error, if any.
+        #[source]
+        source: Option<BoxError>,
+    },
+
+    /// Generation stopped at the token limit before the output was complete.
+    #[error("reply truncated at {max_tokens} tokens; partial text: {partial:?}")]
+    Truncated {
+        /// The limit.
+        max_tokens: usize,
+        /// What was generated.
+        partial: String,
+    },
+
+    /// A dataset folder or file is missing or inconsistent.
+    #[error("dataset {}: {reason}", path.display())]
+    Dataset {
+        /// The file or folder.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+
+    /// A setting is invalid.
+    #[error("configuration: {reason}")]
+    Config {
+        /// What is wrong.
+        reason: String,
+    },
+
+    /// A file could not be read or written.
+    #[error("I/O on {}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+impl Error {
+    /// An [`Error::Unsupported`] with the given description.
+    pub fn unsupported(what: impl Into<String>) -> Self {
+        Error::Unsupported { what: what.into() }
+    }
+
+    /// An [`Error::Config`] with the given reason.
+    pub fn config(reason: impl Into<String>) -> Self {
+        Error::Config {
+            reason: reason.into(),
+        }
+    }
+
+    /// An [`Error::Io`] for `path`.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    /// An [`Error::Model`] for `backend` without a source.
+    pub fn model(backend: &'static str, message: impl Into<String>) -> Self {
+        Error::Model {
+            backend,
+            message: message.into(),
+            source: None,
+        }
+    }
+
+    /// An [`Error::MalformedOutput`].
+    pub fn malformed(text: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::MalformedOutput {
+            text: text.into(),
+            reason: reason.into(),
+        }
+    }
+}

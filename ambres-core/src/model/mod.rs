@@ -1,0 +1,359 @@
+//! The model layer: one async trait, [`Vlm`], that every backend offers, and the synchronous
+//! [`TokenModel`] / [`TokenSession`] pair that local backends implement so that the one guided-decoding loop
+//! in `LocalVlm` drives them.
+//!
+//! Remote backends implement [`Vlm`] directly (the server does the constrained decoding from the schema we
+//! send; the reply is validated). Local backends implement [`TokenModel`] and are wrapped in `LocalVlm`.
+
+// `mod local;` (LocalVlm, the guided-decoding loop) is added with the decoding engine.
+
+use std::fmt::Debug;
+use std::sync::Arc;
+
+use async_trait::async_trait;
+use serde::{Deserialize, Serialize};
+
+use crate::decoding::{Constraint, Vocabulary};
+use crate::error::Result;
+use crate::scene::Observation;
+
+
+/// Who says a message.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// Instructions for the model.
+    System,
+    /// The person (or the agent speaking for them).
+    User,
+    /// The model.
+    Assistant,
+}
+
+/// One piece of a message.
+#[derive(Clone, Debug)]
+pub enum Content {
+    /// Text.
+    Text(String),
+    /// An image, placed where it appears among the parts.
+    Image(Arc<Observation>),
+}
+
+/// One message of a conversation: a role and its parts (text and images, in order).
+#[derive(Clone, Debug)]
+pub struct Message {
+    /// Who says it.
+    pub role: Role,
+    /// What is said, in order.
+    pub content: Vec<Content>,
+}
+
+impl Message {
+    /// A text-only message.
+    pub fn text(role: Role, text: impl Into<String>) -> Self {
+        Message {
+            role,
+            content: vec![Content::Text(text.into())],
+        }
+    }
+
+    /// A user message.
+    pub fn user(text: impl Into<String>) -> Self {
+        Message::text(Role::User, text)
+    }
+
+    /// An assistant message.
+    pub fn assistant(text: impl Into<String>) -> Self {
+        Message::text(Role::Assistant, text)
+    }
+
+    /// A system message.
+    pub fn system(text: impl Into<String>) -> Self {
+        Message::text(Role::System, text)
+    }
+
+    /// A user message with an image first, then text.
+    pub fn user_with_image(image: Arc<Observation>, text: impl Into<String>) -> Self {
+        Message {
+            role: Role::User,
+            content: vec![Content::Image(image), Content::Text(text.into())],
+        }
+    }
+
+    /// The text parts joined, images left out.
+    pub fn joined_text(&self) -> String {
+        let mut out = String::new();
+        for part in &self.content {
+            if let Content::Text(t) = part {
+                out.push_str(t);
+            }
+        }
+        out
+    }
+
+    /// The images in this message, in order.
+    pub fn images(&self) -> impl Iterator<Item = &Arc<Observation>> {
+        self.content.iter().filter_map(|c| match c {
+            Content::Image(i) => Some(i),
+            Content::Text(_) => None,
+        })
+    }
+}
+
+/// How the next token is chosen.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[non_exhaustive]
+pub enum Sampling {
+    /// Always the most likely allowed token (ties broken by the lowest id).
+    Greedy,
+    /// Temperature and nucleus (top-p) sampling with a seeded generator, so a run is reproducible.
+    Temperature {
+        /// Softmax temperature (> 0).
+        temperature: f32,
+        /// Nucleus mass in (0, 1]; 1 keeps every token.
+        top_p: f32,
+        /// Seed of the generator.
+        seed: u64,
+    },
+}
+
+impl Default for Sampling {
+    fn default() -> Self {
+        Sampling::Greedy
+    }
+}
+
+/// One chat request to a [`Vlm`].
+#[derive(Clone, Debug)]
+#[non_exhaustive]
+pub struct ChatRequest {
+    /// The conversation so far; the model answers as the assistant.
+    pub messages: Vec<Message>,
+    /// What the reply must match, if anything.
+    pub constraint: Option<Constraint>,
+    /// How tokens are chosen.
+    pub sampling: Sampling,
+    /// At most this many generated tokens.
+    pub max_tokens: usize,
+    /// Generation stops after any of these strings appears (it is kept out of the reply).
+    pub stop: Vec<String>,
+    /// When set, return this many most likely tokens with their log-probabilities at every step.
+    pub top_logprobs: Option<usize>,
+}
+
+impl ChatRequest {
+    /// A greedy, unconstrained request for `messages` with a 512-token limit.
+    pub fn new(messages: Vec<Message>) -> Self {
+        ChatRequest {
+            messages,
+            constraint: None,
+            sampling: Sampling::Greedy,
+            max_tokens: 512,
+            stop: Vec::new(),
+            top_logprobs: None,
+        }
+    }
+
+    /// Constrains the reply.
+    pub fn with_constraint(mut self, constraint: Constraint) -> Self {
+        self.constraint = Some(constraint);
+        self
+    }
+
+    /// Sets the sampling.
+    pub fn with_sampling(mut self, sampling: Sampling) -> Self {
+        self.sampling = sampling;
+        self
+    }
+
+    /// Sets the token limit.
+    pub fn with_max_tokens(mut self, max_tokens: usize) -> Self {
+        self.max_tokens = max_tokens;
+        self
+    }
+
+    /// Adds stop strings.
+    pub fn with_stop(mut self, stop: impl IntoIterator<Item = impl Into<String>>) -> Self {
+        self.stop.extend(stop.into_iter().map(Into::into));
+        self
+    }
+
+    /// Asks for the `k` most likely tokens and their log-probabilities at every step.
+    pub fn with_top_logprobs(mut self, k: usize) -> Self {
+        self.top_logprobs = Some(k);
+        self
+    }
+
+    /// Whether any message carries an image.
+    pub fn has_images(&self) -> bool {
+        self.messages.iter().any(|m| m.images().next().is_some())
+    }
+}
+
+/// Why generation ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[non_exhaustive]
+pub enum FinishReason {
+    /// The model ended (EOS), or the constraint was complete.
+    Stop,
+    /// A stop string appeared.
+    StopString,
+    /// The token limit was reached.
+    Length,
+}
+
+/// A token and its log-probability.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TokenLogprob {
+    /// The token's text (lossy UTF-8 of its bytes).
+    pub token: String,
+    /// Natural-log probability.
+    pub logprob: f32,
+}
+
+/// What was generated at one step, and the most likely alternatives there.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StepLogprobs {
+    /// The chosen token.
+    pub chosen: TokenLogprob,
+    /// The most likely tokens at this step, most likely first, before any constraint mask.
+    pub top: Vec<TokenLogprob>,
+}
+
+/// A model's reply.
+#[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
+pub struct ChatReply {
+    /// The generated text.
+    pub text: String,
+    /// Why generation ended.
+    pub finish: FinishReason,
+    /// Per-step log-probabilities, when asked for.
+    pub logprobs: Option<Vec<StepLogprobs>>,
+    /// How many tokens were generated (0 when the backend does not say).
+    pub generated_tokens: usize,
+}
+
+impl ChatReply {
+    /// A reply with text and finish reason, no log-probabilities.
+    pub fn new(text: impl Into<String>, finish: FinishReason) -> Self {
+        ChatReply {
+            text: text.into(),
+            finish,
+            logprobs: None,
+            generated_tokens: 0,
+        }
+    }
+}
+
+/// What a backend can do; checked up front so a request fails with `Error::Unsupported` before any work.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[non_exhaustive]
+pub struct Capabilities {
+    /// Accepts images in messages.
+    pub images: bool,
+    /// Can return top log-probabilities.
+    pub logprobs: bool,
+    /// Honours JSON-Schema constraints.
+    pub json_schema: bool,
+    /// Honours regex constraints.
+    pub regex: bool,
+    /// Constraints are enforced by a server (replies are then validated here).
+    pub server_side_constraints: bool,
+    /// Sampling with a seed gives the same output every time.
+    pub deterministic: bool,
+}
+
+impl Capabilities {
+    /// Sets `images`.
+    pub fn with_images(mut self, v: bool) -> Self {
+        self.images = v;
+        self
+    }
+    /// Sets `logprobs`.
+    pub fn with_logprobs(mut self, v: bool) -> Self {
+        self.logprobs = v;
+        self
+    }
+    /// Sets `json_schema`.
+    pub fn with_json_schema(mut self, v: bool) -> Self {
+        self.json_schema = v;
+        self
+    }
+    /// Sets `regex`.
+    pub fn with_regex(mut self, v: bool) -> Self {
+        self.regex = v;
+        self
+    }
+    /// Sets `server_side_constraints`.
+    pub fn with_server_side_constraints(mut self, v: bool) -> Self {
+        self.server_side_constraints = v;
+        self
+    }
+    /// Sets `deterministic`.
+    pub fn with_deterministic(mut self, v: bool) -> Self {
+        self.deterministic = v;
+        self
+    }
+}
+
+/// A vision-language model (or a text model) that answers chat requests.
+///
+/// Dyn-compatible: applications hold an `Arc<dyn Vlm>` and swap backends freely.
+#[async_trait]
+pub trait Vlm: Send + Sync + Debug + 'static {
+    /// A short name for logs and reports (e.g. `mock`, `llama-cpp:SmolLM2-135M`).
+    fn name(&self) -> String;
+
+    /// What this backend supports.
+    fn capabilities(&self) -> Capabilities;
+
+    /// Answers one request.
+    async fn chat(&self, request: ChatRequest) -> Result<ChatReply>;
+}
+
+#[async_trait]
+impl<T: Vlm + ?Sized> Vlm for Arc<T> {
+    fn name(&self) -> String {
+        (**self).name()
+    }
+    fn capabilities(&self) -> Capabilities {
+        (**self).capabilities()
+    }
+    async fn chat(&self, request: ChatRequest) -> Result<ChatReply> {
+        (**self).chat(request).await
+    }
+}
+
+/// A local model seen token by token: the synchronous half of the model layer.
+///
+/// Backends (candle, ort, llama.cpp, mock) implement this; `LocalVlm` runs the guided-decoding loop over it.
+/// Methods may be slow (they run inference); they are always called on a blocking thread.
+pub trait TokenModel: Send + Sync + Debug + 'static {
+    /// The per-request state.
+    type Session: TokenSession;
+
+    /// A short name for logs and reports.
+    fn name(&self) -> String;
+
+    /// What this model supports (`json_schema`/`regex` are provided by the guided loop and need not be set).
+    fn capabilities(&self) -> Capabilities;
+
+    /// The model's vocabulary: exact bytes per token id, EOS ids. Logit vectors have `vocabulary().len()`
+    /// entries.
+    fn vocabulary(&self) -> &Arc<Vocabulary>;
+
+    /// Starts a session for `messages`: applies the chat template (ending with the assistant's turn opening),
+    /// evaluates the prompt, and is ready to give the logits of the first generated token.
+    fn start(&self, messages: &[Message]) -> Result<Self::Session>;
+}
+
+/// One generation in progress on a [`TokenModel`].
+pub trait TokenSession: Send {
+    /// Logits of the next token, one per vocabulary id.
+    fn logits(&mut self) -> Result<&[f32]>;
+
+    /// Appends `token` to the sequence (the next `logits` call then predicts the token after it).
+    fn accept(&mut self, token: u32) -> Result<()>;
+}

@@ -1,0 +1,1 @@
+//! ambres backend crate (in progress).

@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Installs everything the test suite needs, outside the clone, each file checked by sha256.
+#
+#   AMBRES_CACHE      where fixtures and build caches live (default: ~/.cache/ambres)
+#   AMBRES_FIXTURES   = $AMBRES_CACHE/fixtures (exported for the tests)
+#
+# Each part lives in scripts/fixtures.d/NN-name.sh and is sourced in order; a part only does work when its
+# outputs are missing or fail their checksum, so a second run takes seconds.
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+export AMBRES_CACHE="${AMBRES_CACHE:-$HOME/.cache/ambres}"
+export AMBRES_FIXTURES="$AMBRES_CACHE/fixtures"
+mkdir -p "$AMBRES_FIXTURES" "$AMBRES_CACHE/downloads"
+
+log() { printf '[fixtures] %s\n' "$*" >&2; }
+
+# verify FILE SHA256: true when FILE exists and has that digest.
+verify() { [ -f "$1" ] && [ "$(sha256sum "$1" | cut -d' ' -f1)" = "$2" ]; }
+
+# require_sha FILE SHA256: fail loudly unless FILE has that digest.
+require_sha() {
+  if ! verify "$1" "$2"; then
+    log "checksum mismatch for $1 (expected $2, got $(sha256sum "$1" 2>/dev/null | cut -d' ' -f1))"
+    exit 1
+  fi
+}
+
+# apt_install PKG...: installs the Debian packages that are missing.
+apt_install() {
+  local missing=()
+  for p in "$@"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+  [ ${#missing[@]} -eq 0 ] && return 0
+  log "installing Debian packages: ${missing[*]}"
+  if [ "$(id -u)" -eq 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
+  else
+    sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
+  fi
+}
+
+for part in "$here"/fixtures.d/*.sh; do
+  # shellcheck source=/dev/null
+  source "$part"
+done
+log "fixtures ready in $AMBRES_FIXTURES"

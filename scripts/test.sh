@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# The one command that runs every test on a fresh machine: installs what the tests need (Debian packages,
+# fixtures with checksums, cached under ~/.cache/ambres), then runs the whole workspace's tests with every
+# feature. Usage: scripts/test.sh [extra cargo test args]
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+source scripts/env.sh
+bash scripts/fixtures.sh
+export AMBRES_REQUIRE_FIXTURES=1
+cargo test --workspace --all-features --locked "$@"

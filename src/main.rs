@@ -1,0 +1,2 @@
+//! The `ambres` command line.
+fn main() {}
