@@ -8,6 +8,7 @@
 //! backend dependencies; backends live in their own crates.
 #![deny(missing_docs)]
 
+pub mod dataset;
 pub mod decoding;
 pub mod error;
 pub mod model;
