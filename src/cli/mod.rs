@@ -1,0 +1,39 @@
+//! The subcommands of the `ambres` binary, one module each, and what they share.
+
+use std::process::ExitCode;
+
+/// An error that ends a subcommand: printed on stderr, with its exit code.
+#[derive(Debug)]
+pub struct CliError {
+    /// Process exit code (2 for refused input such as an unsupported schema, 1 otherwise).
+    pub code: u8,
+    /// The error.
+    pub error: anyhow::Error,
+}
+
+impl CliError {
+    /// Prints the error chain on stderr and returns the exit code.
+    pub fn report(self) -> ExitCode {
+        eprintln!("error: {:#}", self.error);
+        ExitCode::from(self.code)
+    }
+}
+
+impl<E: Into<anyhow::Error>> From<E> for CliError {
+    fn from(error: E) -> Self {
+        CliError {
+            code: 1,
+            error: error.into(),
+        }
+    }
+}
+
+/// Logs to stderr, filtered by `RUST_LOG` (default `warn`).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}
