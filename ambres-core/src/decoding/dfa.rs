@@ -1,0 +1,367 @@
+//! Regex → a compact, trimmed byte DFA (built with `regex-automata`, never by hand).
+//!
+//! `regex-automata` determinizes the pattern into an anchored dense DFA with byte classes and
+//! [`MatchKind::All`] (the whole language, not leftmost-first: a match never cuts off a longer
+//! continuation). We then copy the part of it reachable from the start state into our own table and trim
+//! every state from which no accepting state can be reached, so "live" means "can still end in a match".
+
+use regex_automata::dfa::{Automaton, StartKind, dense};
+use regex_automata::nfa::thompson;
+use regex_automata::util::primitives::StateID;
+use regex_automata::util::start;
+use regex_automata::{Anchored, MatchKind};
+
+use crate::error::{Error, Result};
+
+/// A state that cannot lead to a match; never stored in the index.
+pub(crate) const DEAD: u32 = u32::MAX;
+
+/// Size limits of one DFA construction (a view of [`super::CompileOptions`]).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct DfaLimits {
+    pub nfa_bytes: usize,
+    pub determinize_bytes: usize,
+    pub dfa_bytes: usize,
+    pub dfa_states: usize,
+}
+
+/// A trimmed byte DFA: states `0..len` (all reachable from start and co-reachable to a match), byte
+/// classes, and a flat transition table of `len × classes` entries ([`DEAD`] for no transition).
+#[derive(Clone, Debug)]
+pub(crate) struct ByteDfa {
+    classes: [u8; 256],
+    class_count: usize,
+    table: Vec<u32>,
+    accepting: Vec<bool>,
+    start: u32,
+}
+
+impl ByteDfa {
+    /// Compiles `pattern` so that a byte string is accepted iff the whole string matches it.
+    pub fn build(pattern: &str, limits: DfaLimits) -> Result<ByteDfa> {
+        let syntax = regex_automata::util::syntax::Config::new()
+            .unicode(true)
+            .utf8(true);
+        let nfa = thompson::Compiler::new()
+            .syntax(syntax)
+            .configure(
+                thompson::Config::new()
+                    .nfa_size_limit(Some(limits.nfa_bytes))
+                    .shrink(false)
+                    .utf8(true),
+            )
+            .build(pattern)
+            .map_err(|err| match err.size_limit() {
+                Some(limit) => Error::LimitExceeded {
+                    limit: "max_nfa_bytes",
+                    detail: format!("the regex's NFA needs more than {limit} bytes"),
+                },
+                None => Error::InvalidRegex {
+                    reason: err.to_string(),
+                },
+            })?;
+        let dfa = dense::Builder::new()
+            .configure(
+                dense::Config::new()
+                    .match_kind(MatchKind::All)
+                    .start_kind(StartKind::Anchored)
+                    .byte_classes(true)
+                    .minimize(false)
+                    .determinize_size_limit(Some(limits.determinize_bytes))
+                    .dfa_size_limit(Some(limits.dfa_bytes)),
+            )
+            .build_from_nfa(&nfa)
+            .map_err(|err| {
+                if err.is_size_limit_exceeded() {
+                    Error::LimitExceeded {
+                        limit: "max_dfa_bytes",
+                        detail: format!(
+                            "determinizing the regex exceeded the DFA limits ({} bytes for the DFA, {} \
+                             bytes while determinizing): {err}",
+                            limits.dfa_bytes, limits.determinize_bytes
+                        ),
+                    }
+                } else {
+                    Error::InvalidRegex {
+                        reason: err.to_string(),
+                    }
+                }
+            })?;
+        Self::from_dense(&dfa, limits.dfa_states)
+    }
+
+    fn from_dense(dfa: &dense::DFA<Vec<u32>>, max_states: usize) -> Result<ByteDfa> {
+        let byte_classes = dfa.byte_classes();
+        let mut classes = [0u8; 256];
+        let mut representatives: Vec<u8> = Vec::new();
+        for byte in 0..=255u8 {
+            let class = byte_classes.get(byte);
+            classes[byte as usize] = class;
+            if class as usize == representatives.len() {
+                representatives.push(byte);
+            }
+        }
+        let class_count = representatives.len();
+        let start = dfa
+            .start_state(&start::Config::new().anchored(Anchored::Yes))
+            .map_err(|err| Error::InvalidRegex {
+                reason: format!("no anchored start state: {err}"),
+            })?;
+
+        // Forward pass: number the states reachable from start (breadth first).
+        let mut ids: std::collections::HashMap<StateID, u32> = std::collections::HashMap::new();
+        let mut order: Vec<StateID> = Vec::new();
+        let is_dead = |s: StateID| dfa.is_dead_state(s) || dfa.is_quit_state(s);
+        let mut raw_table: Vec<u32> = Vec::new();
+        if !is_dead(start) {
+            ids.insert(start, 0);
+            order.push(start);
+        }
+        let mut next = 0;
+        while next < order.len() {
+            let state = order[next];
+            next += 1;
+            for &byte in &representatives {
+                let target = dfa.next_state(state, byte);
+                if is_dead(target) {
+                    raw_table.push(DEAD);
+                    continue;
+                }
+                let id = match ids.get(&target) {
+                    Some(&id) => id,
+                    None => {
+                        if order.len() >= max_states {
+                            return Err(Error::LimitExceeded {
+                                limit: "max_dfa_states",
+                                detail: format!("the DFA has more than {max_states} states"),
+                            });
+                        }
+                        let id = order.len() as u32;
+                        ids.insert(target, id);
+                        order.push(target);
+                        id
+                    }
+                };
+                raw_table.push(id);
+            }
+        }
+        let raw_accepting: Vec<bool> = order
+            .iter()
+            .map(|&s| dfa.is_match_state(dfa.next_eoi_state(s)))
+            .collect();
+
+        // Backward pass: keep the states from which an accepting state is reachable.
+        let n = order.len();
+        let mut reverse: Vec<Vec<u32>> = vec![Vec::new(); n];
+        for state in 0..n {
+            for class in 0..class_count {
+                let target = raw_table[state * class_count + class];
+                if target != DEAD {
+                    reverse[target as usize].push(state as u32);
+                }
+            }
+        }
+        let mut live = raw_accepting.clone();
+        let mut stack: Vec<u32> = (0..n as u32).filter(|&s| live[s as usize]).collect();
+        while let Some(state) = stack.pop() {
+            for &source in &reverse[state as usize] {
+                if !live[source as usize] {
+                    live[source as usize] = true;
+                    stack.push(source);
+                }
+            }
+        }
+
+        // Renumber the live states densely (start stays 0 when live) and rewrite the table.
+        let mut renumber = vec![DEAD; n];
+        let mut count = 0u32;
+        for (state, &is_live) in live.iter().enumerate() {
+            if is_live {
+                renumber[state] = count;
+                count += 1;
+            }
+        }
+        let mut table = Vec::with_capacity(count as usize * class_count);
+        let mut accepting = Vec::with_capacity(count as usize);
+        for state in 0..n {
+            if !live[state] {
+                continue;
+            }
+            accepting.push(raw_accepting[state]);
+            for class in 0..class_count {
+                let target = raw_table[state * class_count + class];
+                table.push(if target == DEAD {
+                    DEAD
+                } else {
+                    renumber[target as usize]
+                });
+            }
+        }
+        let start = if n > 0 { renumber[0] } else { DEAD };
+        Ok(ByteDfa {
+            classes,
+            class_count,
+            table,
+            accepting,
+            start,
+        })
+    }
+
+    /// The start state, or [`DEAD`] when the language is empty.
+    pub fn start(&self) -> u32 {
+        self.start
+    }
+
+    /// Number of live states.
+    pub fn len(&self) -> usize {
+        self.accepting.len()
+    }
+
+    /// The state after `byte` from `state` ([`DEAD`] when none). `state` must be live.
+    #[inline]
+    pub fn next(&self, state: u32, byte: u8) -> u32 {
+        self.table[state as usize * self.class_count + self.classes[byte as usize] as usize]
+    }
+
+    /// The state after `bytes` from `state`, or [`DEAD`].
+    #[inline]
+    pub fn walk(&self, mut state: u32, bytes: &[u8]) -> u32 {
+        for &byte in bytes {
+            if state == DEAD {
+                return DEAD;
+            }
+            state = self.next(state, byte);
+        }
+        state
+    }
+
+    /// Whether the text read so far, ending in `state`, matches the whole pattern.
+    #[inline]
+    pub fn is_accepting(&self, state: u32) -> bool {
+        self.accepting[state as usize]
+    }
+
+    /// Bytes held by the transition table and flags.
+    pub fn memory_bytes(&self) -> usize {
+        self.table.len() * 4 + self.accepting.len() + 256
+    }
+
+    /// Row of `state` in the table, indexed by byte class.
+    #[inline]
+    pub(crate) fn row(&self, state: u32) -> &[u32] {
+        let at = state as usize * self.class_count;
+        &self.table[at..at + self.class_count]
+    }
+
+    /// Byte → class map.
+    #[inline]
+    pub(crate) fn classes(&self) -> &[u8; 256] {
+        &self.classes
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> DfaLimits {
+        DfaLimits {
+            nfa_bytes: 1 << 24,
+            determinize_bytes: 1 << 26,
+            dfa_bytes: 1 << 26,
+            dfa_states: 100_000,
+        }
+    }
+
+    fn accepts(dfa: &ByteDfa, text: &[u8]) -> bool {
+        let state = dfa.walk(dfa.start(), text);
+        state != DEAD && dfa.is_accepting(state)
+    }
+
+    #[test]
+    fn whole_match_semantics() {
+        let dfa = ByteDfa::build("a|ab|abc", limits()).unwrap();
+        assert!(accepts(&dfa, b"a"));
+        assert!(accepts(&dfa, b"ab"));
+        assert!(accepts(&dfa, b"abc"));
+        assert!(!accepts(&dfa, b""));
+        assert!(!accepts(&dfa, b"abcd"));
+        assert!(!accepts(&dfa, b"b"));
+    }
+
+    #[test]
+    fn states_that_cannot_finish_are_dead() {
+        // Nothing can follow `x`, so `x` must lead to DEAD.
+        let dfa = ByteDfa::build("y|x[a&&b]", limits()).unwrap();
+        assert_eq!(dfa.next(dfa.start(), b'x'), DEAD);
+        assert!(accepts(&dfa, b"y"));
+    }
+
+    #[test]
+    fn empty_language_has_no_start() {
+        let dfa = ByteDfa::build("[a&&b]", limits()).unwrap();
+        assert_eq!(dfa.start(), DEAD);
+        assert_eq!(dfa.len(), 0);
+    }
+
+    #[test]
+    fn utf8_classes_walk_bytes() {
+        let dfa = ByteDfa::build("[^\"]*", limits()).unwrap();
+        assert!(accepts(&dfa, "héllo ☃ 😀".as_bytes()));
+        // A lone continuation byte is not UTF-8.
+        assert!(!accepts(&dfa, &[0x80]));
+        // A partial code point is live but not accepting.
+        let partial = dfa.walk(dfa.start(), &[0xE2, 0x98]);
+        assert_ne!(partial, DEAD);
+        assert!(!dfa.is_accepting(partial));
+    }
+
+    #[test]
+    fn bad_regex_is_invalid_regex() {
+        let err = ByteDfa::build("(ab", limits()).unwrap_err();
+        assert!(matches!(err, Error::InvalidRegex { .. }), "{err:?}");
+    }
+
+    #[test]
+    fn size_limits_are_typed() {
+        let mut small = limits();
+        small.nfa_bytes = 100;
+        let err = ByteDfa::build("\\w{50}", small).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                Error::LimitExceeded {
+                    limit: "max_nfa_bytes",
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+        let mut small = limits();
+        small.dfa_bytes = 1000;
+        let err = ByteDfa::build("[a-z]{0,30}x[a-z]{20}", small).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                Error::LimitExceeded {
+                    limit: "max_dfa_bytes",
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+        let mut small = limits();
+        small.dfa_states = 5;
+        let err = ByteDfa::build("[0-9]{10}", small).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                Error::LimitExceeded {
+                    limit: "max_dfa_states",
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+    }
+}

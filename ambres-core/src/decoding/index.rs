@@ -1,0 +1,449 @@
+//! The token index: for every DFA state a token sequence can reach, the ready bitset of allowed tokens.
+//!
+//! Built by walking the vocabulary's token trie over the DFA once per reachable state: shared prefixes are
+//! walked once, and a dead transition skips the whole subtree below it. The next state of an allowed token
+//! is not stored per (state, token): it is the DFA walk over the token's bytes (a few table lookups), so
+//! the index holds only masks (deduplicated: states with the same allowed set share one) plus the DFA.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::dfa::{ByteDfa, DEAD};
+use super::mask::TokenMask;
+use super::trie::TokenTrie;
+use super::{CompileOptions, Constraint, Vocabulary, constraint_to_regex};
+use crate::error::{Error, Result};
+
+/// Sizes and timings of one [`TokenIndex`].
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[non_exhaustive]
+pub struct IndexStats {
+    /// Length of the regex the constraint compiled to.
+    pub regex_bytes: usize,
+    /// Live DFA states (reachable from start and able to reach a match).
+    pub dfa_states: usize,
+    /// States a token sequence can reach (each has a mask).
+    pub index_states: usize,
+    /// Distinct masks after deduplication.
+    pub unique_masks: usize,
+    /// Bytes held by the index: masks, DFA table, state maps (not the shared vocabulary and its trie).
+    pub index_bytes: usize,
+    /// Wall time of the whole build (regex, DFA, masks), in milliseconds.
+    pub build_ms: f64,
+}
+
+/// Allowed tokens per reachable DFA state for one (constraint, vocabulary) pair. `Send + Sync`; share it
+/// behind `Arc` and give each request a [`super::Guide`].
+///
+/// Cost: one trie walk per index state. A state inside a JSON string allows nearly every token and its
+/// walk visits nearly the whole trie (about 1 ms at 151k tokens); states in fixed text prune at once.
+/// Memory: one bitset per distinct allowed set (19 KB at 151k tokens) plus the DFA table.
+#[derive(Debug)]
+pub struct TokenIndex {
+    vocabulary: Arc<Vocabulary>,
+    dfa: ByteDfa,
+    /// The distinct masks; the last one is empty (for a finished guide).
+    masks: Vec<TokenMask>,
+    /// Per mask: whether it allows a token that is not EOS.
+    continues: Vec<bool>,
+    /// Per DFA state: its mask, or `DEAD` when no token sequence reaches it.
+    state_mask: Vec<u32>,
+    /// The mask of the first step when the vocabulary strips a leading space (see
+    /// [`Vocabulary::strips_leading_space`]).
+    initial_mask: Option<u32>,
+    stats: IndexStats,
+}
+
+/// Where a guide stands: a DFA state, and whether the first token (read without its leading space) is
+/// still to come.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Cursor {
+    pub state: u32,
+    pub initial: bool,
+}
+
+impl TokenIndex {
+    /// Compiles `constraint` and indexes it over `vocabulary`. See [`super::compile`] for the cached form.
+    ///
+    /// Errors: the constraint's own ([`Error::InvalidRegex`], schema errors, [`Error::LimitExceeded`] for
+    /// the regex and DFA limits), [`Error::LimitExceeded`] (`max_index_bytes`) when the masks outgrow the
+    /// limit, and [`Error::InvalidRegex`] when nothing at all can match (or no token sequence of this
+    /// vocabulary can).
+    pub fn build(
+        constraint: &Constraint,
+        vocabulary: &Arc<Vocabulary>,
+        options: &CompileOptions,
+    ) -> Result<Self> {
+        let started = Instant::now();
+        let regex = constraint_to_regex(constraint, options)?;
+        let dfa = ByteDfa::build(&regex, options.dfa_limits())?;
+        Self::from_dfa(dfa, regex.len(), vocabulary, options, started)
+    }
+
+    fn from_dfa(
+        dfa: ByteDfa,
+        regex_bytes: usize,
+        vocabulary: &Arc<Vocabulary>,
+        options: &CompileOptions,
+        started: Instant,
+    ) -> Result<Self> {
+        if dfa.start() == DEAD {
+            return Err(Error::InvalidRegex {
+                reason: "the pattern matches no text at all".into(),
+            });
+        }
+        let trie = vocabulary.trie();
+        let strip = vocabulary.strips_leading_space();
+        let start = dfa.start();
+
+        // First pass: discover the states tokens reach, and their masks.
+        let mut builder = Builder::new(&dfa, trie, vocabulary.len(), true);
+        let initial = strip.then(|| builder.walk(start, true));
+        if !strip {
+            builder.discover(start);
+        }
+        let mut walked: Vec<(u32, WalkResult)> = Vec::new();
+        while let Some(state) = builder.next_queued() {
+            let result = builder.walk(state, false);
+            walked.push((state, result));
+        }
+        drop(builder);
+
+        // Which states can still reach a match through tokens (with byte-complete vocabularies, all).
+        let mut can_finish = vec![false; dfa.len()];
+        let mut reverse: HashMap<u32, Vec<u32>> = HashMap::new();
+        for (state, result) in &walked {
+            can_finish[*state as usize] |= dfa.is_accepting(*state);
+            for &next in &result.successors {
+                reverse.entry(next).or_default().push(*state);
+            }
+        }
+        let mut stack: Vec<u32> = walked
+            .iter()
+            .map(|(s, _)| *s)
+            .filter(|&s| can_finish[s as usize])
+            .collect();
+        while let Some(state) = stack.pop() {
+            for &source in reverse.get(&state).map(Vec::as_slice).unwrap_or(&[]) {
+                if !can_finish[source as usize] {
+                    can_finish[source as usize] = true;
+                    stack.push(source);
+                }
+            }
+        }
+        let start_ok = match &initial {
+            Some(result) => {
+                dfa.is_accepting(start) || result.successors.iter().any(|&s| can_finish[s as usize])
+            }
+            None => can_finish[start as usize],
+        };
+        if !start_ok {
+            return Err(Error::InvalidRegex {
+                reason: "no token sequence of this vocabulary produces a matching text".into(),
+            });
+        }
+        let stuck: Vec<u32> = walked
+            .iter()
+            .map(|(s, _)| *s)
+            .filter(|&s| !can_finish[s as usize])
+            .collect();
+        let (walked, initial) = if stuck.is_empty() {
+            (walked, initial)
+        } else {
+            // Walk again the states that lead into a stuck state, leaving out tokens that end in one.
+            let mut builder = Builder::new(&dfa, trie, vocabulary.len(), false);
+            builder.ends_allowed = Some(&can_finish);
+            let mut again = |state: u32, first: bool, result: WalkResult| {
+                if result.successors.iter().any(|&s| !can_finish[s as usize]) {
+                    builder.walk(state, first)
+                } else {
+                    result
+                }
+            };
+            let initial = initial.map(|r| again(start, true, r));
+            let walked: Vec<(u32, WalkResult)> = walked
+                .into_iter()
+                .filter(|(s, _)| can_finish[*s as usize])
+                .map(|(s, r)| (s, again(s, false, r)))
+                .collect();
+            (walked, initial)
+        };
+
+        // Add EOS in accepting states and deduplicate the masks.
+        let mut store = MaskStore::new(options.max_index_bytes());
+        let mut state_mask = vec![DEAD; dfa.len()];
+        let with_eos = |state: u32, result: WalkResult| {
+            let mut mask = result.mask;
+            if dfa.is_accepting(state) {
+                for &eos in vocabulary.eos_ids() {
+                    mask.insert(eos);
+                }
+            }
+            (mask, result.allowed > 0)
+        };
+        let index_states = walked.len() + initial.is_some() as usize;
+        for (state, result) in walked {
+            let (mask, continues) = with_eos(state, result);
+            state_mask[state as usize] = store.intern(mask, continues)?;
+        }
+        let initial_mask = match initial {
+            Some(result) => {
+                let (mask, continues) = with_eos(start, result);
+                Some(store.intern(mask, continues)?)
+            }
+            None => None,
+        };
+        let unique_masks = store.masks.len();
+        store.masks.push(TokenMask::new(vocabulary.len()));
+        store.continues.push(false);
+
+        let index_bytes = store.bytes
+            + TokenMask::new(vocabulary.len()).memory_bytes()
+            + dfa.memory_bytes()
+            + state_mask.len() * 4
+            + store.continues.len();
+        let limit = options.max_index_bytes();
+        if index_bytes > limit {
+            return Err(Error::LimitExceeded {
+                limit: "max_index_bytes",
+                detail: format!("the token index needs {index_bytes} bytes (limit {limit})"),
+            });
+        }
+        let stats = IndexStats {
+            regex_bytes,
+            dfa_states: dfa.len(),
+            index_states,
+            unique_masks,
+            index_bytes,
+            build_ms: started.elapsed().as_secs_f64() * 1000.0,
+        };
+        Ok(TokenIndex {
+            vocabulary: Arc::clone(vocabulary),
+            dfa,
+            masks: store.masks,
+            continues: store.continues,
+            state_mask,
+            initial_mask,
+            stats,
+        })
+    }
+
+    /// Sizes and build time.
+    pub fn stats(&self) -> IndexStats {
+        self.stats.clone()
+    }
+
+    /// The vocabulary the index was built over.
+    pub fn vocabulary(&self) -> &Arc<Vocabulary> {
+        &self.vocabulary
+    }
+
+    pub(crate) fn start(&self) -> Cursor {
+        Cursor {
+            state: self.dfa.start(),
+            initial: self.initial_mask.is_some(),
+        }
+    }
+
+    /// The mask id at `cursor`.
+    #[inline]
+    pub(crate) fn mask_id(&self, cursor: Cursor) -> u32 {
+        if cursor.initial {
+            self.initial_mask.unwrap_or(self.empty_mask_id())
+        } else {
+            self.state_mask[cursor.state as usize]
+        }
+    }
+
+    #[inline]
+    pub(crate) fn mask_by_id(&self, id: u32) -> &TokenMask {
+        &self.masks[id as usize]
+    }
+
+    #[inline]
+    pub(crate) fn empty_mask_id(&self) -> u32 {
+        self.masks.len() as u32 - 1
+    }
+
+    /// Whether the mask allows some non-EOS token.
+    #[inline]
+    pub(crate) fn continues(&self, id: u32) -> bool {
+        self.continues[id as usize]
+    }
+
+    #[inline]
+    pub(crate) fn is_accepting(&self, cursor: Cursor) -> bool {
+        self.dfa.is_accepting(cursor.state)
+    }
+
+    /// The cursor after the text of an allowed, non-EOS `token`.
+    #[inline]
+    pub(crate) fn step(&self, cursor: Cursor, token: u32) -> Cursor {
+        let bytes = self.vocabulary.token_bytes(token).unwrap_or_default();
+        let bytes = match (cursor.initial, bytes.first()) {
+            (true, Some(b' ')) => &bytes[1..],
+            _ => bytes,
+        };
+        Cursor {
+            state: self.dfa.walk(cursor.state, bytes),
+            initial: false,
+        }
+    }
+}
+
+/// Distinct masks, in order of first appearance, with the bytes they hold.
+struct MaskStore {
+    masks: Vec<TokenMask>,
+    continues: Vec<bool>,
+    ids: HashMap<TokenMask, u32>,
+    bytes: usize,
+    limit: usize,
+}
+
+impl MaskStore {
+    fn new(limit: usize) -> Self {
+        MaskStore {
+            masks: Vec::new(),
+            continues: Vec::new(),
+            ids: HashMap::new(),
+            bytes: 0,
+            limit,
+        }
+    }
+
+    fn intern(&mut self, mask: TokenMask, continues: bool) -> Result<u32> {
+        if let Some(&id) = self.ids.get(&mask) {
+            return Ok(id);
+        }
+        self.bytes += mask.memory_bytes();
+        if self.bytes > self.limit {
+            return Err(Error::LimitExceeded {
+                limit: "max_index_bytes",
+                detail: format!(
+                    "the token index needs more than {} bytes ({} distinct masks of {} bytes)",
+                    self.limit,
+                    self.masks.len() + 1,
+                    mask.memory_bytes()
+                ),
+            });
+        }
+        let id = self.masks.len() as u32;
+        self.ids.insert(mask.clone(), id);
+        self.masks.push(mask);
+        self.continues.push(continues);
+        Ok(id)
+    }
+}
+
+/// What one trie walk from a state found.
+struct WalkResult {
+    mask: TokenMask,
+    allowed: usize,
+    successors: Vec<u32>,
+}
+
+/// Walks the trie over a DFA, one state at a time, and (optionally) queues the states it discovers.
+struct Builder<'a> {
+    dfa: &'a ByteDfa,
+    trie: &'a TokenTrie,
+    len: usize,
+    stack: Vec<u32>,
+    mark: Vec<u32>,
+    epoch: u32,
+    discovering: bool,
+    /// When set, tokens may only end in these states.
+    ends_allowed: Option<&'a [bool]>,
+    seen: Vec<bool>,
+    queue: Vec<u32>,
+    queued: usize,
+}
+
+impl<'a> Builder<'a> {
+    fn new(dfa: &'a ByteDfa, trie: &'a TokenTrie, len: usize, discovering: bool) -> Self {
+        Builder {
+            dfa,
+            trie,
+            len,
+            stack: vec![DEAD; trie.max_depth + 1],
+            mark: vec![0; dfa.len()],
+            epoch: 0,
+            discovering,
+            ends_allowed: None,
+            seen: vec![false; dfa.len()],
+            queue: Vec::new(),
+            queued: 0,
+        }
+    }
+
+    fn discover(&mut self, state: u32) {
+        if self.discovering && !self.seen[state as usize] {
+            self.seen[state as usize] = true;
+            self.queue.push(state);
+        }
+    }
+
+    fn next_queued(&mut self) -> Option<u32> {
+        let state = self.queue.get(self.queued).copied()?;
+        self.queued += 1;
+        Some(state)
+    }
+
+    /// Walks the trie from `state`; with `first`, a token's leading space is read as nothing.
+    fn walk(&mut self, state: u32, first: bool) -> WalkResult {
+        self.epoch += 1;
+        let epoch = self.epoch;
+        let mut mask = TokenMask::new(self.len);
+        let mut allowed = 0;
+        let mut successors = Vec::new();
+        let nodes = &self.trie.nodes;
+        let sorted = &self.trie.sorted;
+        let classes = self.dfa.classes();
+        self.stack[0] = state;
+        let real = nodes.len() - 1;
+        let words = mask.words_mut();
+        let mut i = 0;
+        while i < real {
+            let node = nodes[i];
+            let parent = self.stack[node.depth as usize - 1];
+            let next = if first && node.depth == 1 && node.byte == b' ' {
+                parent
+            } else {
+                self.dfa.row(parent)[classes[node.byte as usize] as usize]
+            };
+            if next == DEAD {
+                i = node.skip as usize;
+                continue;
+            }
+            self.stack[node.depth as usize] = next;
+            let lo = node.tokens as usize;
+            let hi = nodes[i + 1].tokens as usize;
+            if lo < hi && self.ends_allowed.is_none_or(|ok| ok[next as usize]) {
+                for &token in &sorted[lo..hi] {
+                    words[token as usize / 64] |= 1 << (token % 64);
+                }
+                allowed += hi - lo;
+                if self.mark[next as usize] != epoch {
+                    self.mark[next as usize] = epoch;
+                    successors.push(next);
+                    if self.discovering && !self.seen[next as usize] {
+                        self.seen[next as usize] = true;
+                        self.queue.push(next);
+                    }
+                }
+            }
+            i += 1;
+        }
+        WalkResult {
+            mask,
+            allowed,
+            successors,
+        }
+    }
+}
+
+#[cfg(test)]
+#[path = "index_tests.rs"]
+mod tests;

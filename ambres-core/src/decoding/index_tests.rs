@@ -1,0 +1,390 @@
+//! Tests of the token index and guide: fixed cases, refusals, and property tests against a brute-force
+//! reference (whole-token walks over regex-automata's own DFA, no trie, no masks).
+
+use std::collections::{HashMap, HashSet};
+use std::sync::Arc;
+
+use proptest::prelude::*;
+use regex_automata::dfa::{Automaton, StartKind, dense};
+use regex_automata::util::primitives::StateID;
+use regex_automata::util::start;
+use regex_automata::{Anchored, MatchKind};
+
+use crate::decoding::{CompileOptions, Constraint, Guide, TokenIndex, Vocabulary};
+use crate::error::Error;
+
+fn vocab(tokens: &[&str]) -> Arc<Vocabulary> {
+    let mut list: Vec<Option<Vec<u8>>> =
+        tokens.iter().map(|t| Some(t.as_bytes().to_vec())).collect();
+    list.push(None);
+    Arc::new(Vocabulary::new(list, vec![tokens.len() as u32]).unwrap())
+}
+
+fn index(pattern: &str, vocabulary: &Arc<Vocabulary>) -> Arc<TokenIndex> {
+    Arc::new(
+        TokenIndex::build(
+            &Constraint::Regex(pattern.into()),
+            vocabulary,
+            &CompileOptions::default(),
+        )
+        .unwrap(),
+    )
+}
+
+fn allowed(guide: &Guide) -> Vec<u32> {
+    guide.mask().iter_ones().collect()
+}
+
+#[test]
+fn guide_walks_a_small_language() {
+    // ids: 0 "a", 1 "b", 2 "ab", 3 "ba", 4 "c", 5 EOS
+    let v = vocab(&["a", "b", "ab", "ba", "c"]);
+    let mut g = Guide::new(index("(ab)+", &v));
+    assert_eq!(allowed(&g), vec![0, 2]);
+    assert!(!g.is_accepting() && !g.is_finished());
+    g.advance(0).unwrap();
+    assert_eq!(allowed(&g), vec![1, 3]);
+    g.advance(1).unwrap();
+    assert!(g.is_accepting() && !g.is_finished());
+    assert_eq!(allowed(&g), vec![0, 2, 5]);
+    assert!(matches!(
+        g.advance(4),
+        Err(Error::TokenRejected { token: 4 })
+    ));
+    assert!(g.allows(5));
+    g.advance(5).unwrap();
+    assert!(g.is_finished() && !g.is_accepting());
+    assert_eq!(g.mask().count_ones(), 0);
+    assert!(matches!(
+        g.advance(0),
+        Err(Error::TokenRejected { token: 0 })
+    ));
+    g.reset();
+    assert_eq!(allowed(&g), vec![0, 2]);
+}
+
+#[test]
+fn finished_when_accepting_and_nothing_else_fits() {
+    let v = vocab(&["x", "y"]);
+    let mut g = Guide::new(index("xy", &v));
+    g.advance(0).unwrap();
+    g.advance(1).unwrap();
+    assert!(g.is_finished() && g.is_accepting());
+    assert_eq!(allowed(&g), vec![2]);
+}
+
+#[test]
+fn token_crossing_a_code_point_boundary() {
+    // "é" is C3 A9; tokens split it.
+    let mut list: Vec<Option<Vec<u8>>> = vec![
+        Some(vec![0xC3]),
+        Some(vec![0xA9, b'!']),
+        Some(vec![0xA9]),
+        Some(b"!".to_vec()),
+    ];
+    list.push(None);
+    let v = Arc::new(Vocabulary::new(list, vec![4]).unwrap());
+    let mut g = Guide::new(index("é+!", &v));
+    assert_eq!(allowed(&g), vec![0]);
+    g.advance(0).unwrap();
+    assert_eq!(allowed(&g), vec![1, 2]);
+    g.advance(1).unwrap();
+    assert!(g.is_finished());
+}
+
+#[test]
+fn leading_space_of_the_first_token_is_dropped() {
+    let v = vocab(&[" {", "{", "}", " ", " }"]);
+    let v = Arc::new(Arc::unwrap_or_clone(v).with_strip_leading_space(true));
+    let idx = index(r"\{ ?\}", &v);
+    let mut g = Guide::new(Arc::clone(&idx));
+    // " {" reads as "{"; " " reads as "", then "{" must follow.
+    assert_eq!(allowed(&g), vec![0, 1, 3]);
+    g.advance(0).unwrap();
+    assert_eq!(allowed(&g), vec![2, 3, 4]);
+    g.advance(4).unwrap();
+    assert!(g.is_accepting());
+    let mut g = Guide::new(idx);
+    g.advance(3).unwrap();
+    assert_eq!(allowed(&g), vec![1]);
+    assert_eq!(v.decode(&[3, 1, 2]), b"{}");
+}
+
+#[test]
+fn states_no_token_can_finish_are_pruned() {
+    // "a" leads into a state that needs "b" or "c", and no token starts with either.
+    let v = vocab(&["a", "ab"]);
+    let mut g = Guide::new(index("ac|ab", &v));
+    assert_eq!(allowed(&g), vec![1]);
+    g.advance(1).unwrap();
+    assert!(g.is_finished());
+}
+
+#[test]
+fn refusals_are_typed() {
+    let v = vocab(&["a"]);
+    let build = |pattern: &str, options: CompileOptions| {
+        TokenIndex::build(&Constraint::Regex(pattern.into()), &v, &options).unwrap_err()
+    };
+    let err = build("(a", CompileOptions::default());
+    assert!(matches!(err, Error::InvalidRegex { .. }), "{err:?}");
+    let err = build("[a&&b]", CompileOptions::default());
+    assert!(matches!(err, Error::InvalidRegex { .. }), "{err:?}");
+    let err = build("b", CompileOptions::default());
+    assert!(matches!(err, Error::InvalidRegex { .. }), "{err:?}");
+    let err = build("a{3}", CompileOptions::default().with_max_regex_bytes(2));
+    assert!(
+        matches!(
+            err,
+            Error::LimitExceeded {
+                limit: "max_regex_bytes",
+                ..
+            }
+        ),
+        "{err:?}"
+    );
+    let err = build("a{1,40}", CompileOptions::default().with_max_dfa_states(10));
+    assert!(
+        matches!(
+            err,
+            Error::LimitExceeded {
+                limit: "max_dfa_states",
+                ..
+            }
+        ),
+        "{err:?}"
+    );
+    let err = build(
+        "[a-z]{40}",
+        CompileOptions::default().with_max_nfa_bytes(64),
+    );
+    assert!(
+        matches!(
+            err,
+            Error::LimitExceeded {
+                limit: "max_nfa_bytes",
+                ..
+            }
+        ),
+        "{err:?}"
+    );
+    let err = build(
+        "\\w{1,60}",
+        CompileOptions::default().with_max_dfa_bytes(4096),
+    );
+    assert!(
+        matches!(
+            err,
+            Error::LimitExceeded {
+                limit: "max_dfa_bytes",
+                ..
+            }
+        ),
+        "{err:?}"
+    );
+    let err = build(
+        "a{1,40}",
+        CompileOptions::default().with_max_index_bytes(200),
+    );
+    assert!(
+        matches!(
+            err,
+            Error::LimitExceeded {
+                limit: "max_index_bytes",
+                ..
+            }
+        ),
+        "{err:?}"
+    );
+}
+
+#[test]
+fn identical_masks_are_shared_and_stats_add_up() {
+    let v = Arc::new(Vocabulary::byte_level());
+    let idx = index("[0-9]{6}", &v);
+    let stats = idx.stats();
+    assert_eq!(stats.dfa_states, 7);
+    assert_eq!(stats.index_states, 7);
+    // Six states allow the digits, the last only EOS.
+    assert_eq!(stats.unique_masks, 2);
+    assert_eq!(stats.regex_bytes, 8);
+    assert!(stats.index_bytes > 0 && stats.build_ms >= 0.0);
+}
+
+#[test]
+fn index_is_send_and_sync() {
+    fn check<T: Send + Sync>() {}
+    check::<TokenIndex>();
+    check::<Guide>();
+}
+
+/// The reference: whole-token walks over regex-automata's DFA, with token-level viability computed by a
+/// fixed point over the states reachable from start.
+struct Reference {
+    dfa: dense::DFA<Vec<u32>>,
+    vocabulary: Arc<Vocabulary>,
+    viable: HashSet<StateID>,
+}
+
+impl Reference {
+    fn new(pattern: &str, vocabulary: &Arc<Vocabulary>) -> Reference {
+        let dfa = dense::Builder::new()
+            .configure(
+                dense::Config::new()
+                    .match_kind(MatchKind::All)
+                    .start_kind(StartKind::Anchored),
+            )
+            .build(pattern)
+            .unwrap();
+        let mut reference = Reference {
+            dfa,
+            vocabulary: Arc::clone(vocabulary),
+            viable: HashSet::new(),
+        };
+        let start = reference.start();
+        let mut edges: HashMap<StateID, Vec<StateID>> = HashMap::new();
+        let mut todo = vec![start];
+        let mut seen = HashSet::from([start]);
+        while let Some(state) = todo.pop() {
+            let mut out = Vec::new();
+            for id in 0..vocabulary.len() as u32 {
+                if let Some(next) = reference.walk_token(state, id) {
+                    out.push(next);
+                    if seen.insert(next) {
+                        todo.push(next);
+                    }
+                }
+            }
+            edges.insert(state, out);
+        }
+        let mut viable: HashSet<StateID> = seen
+            .iter()
+            .copied()
+            .filter(|&s| reference.accepts(s))
+            .collect();
+        loop {
+            let before = viable.len();
+            for (&state, out) in &edges {
+                if out.iter().any(|n| viable.contains(n)) {
+                    viable.insert(state);
+                }
+            }
+            if viable.len() == before {
+                break;
+            }
+        }
+        reference.viable = viable;
+        reference
+    }
+
+    fn start(&self) -> StateID {
+        self.dfa
+            .start_state(&start::Config::new().anchored(Anchored::Yes))
+            .unwrap()
+    }
+
+    fn accepts(&self, state: StateID) -> bool {
+        self.dfa.is_match_state(self.dfa.next_eoi_state(state))
+    }
+
+    fn walk_token(&self, mut state: StateID, id: u32) -> Option<StateID> {
+        if self.vocabulary.is_eos(id) {
+            return None;
+        }
+        let bytes = self.vocabulary.token_bytes(id).filter(|b| !b.is_empty())?;
+        for &byte in bytes {
+            state = self.dfa.next_state(state, byte);
+            if self.dfa.is_dead_state(state) {
+                return None;
+            }
+        }
+        Some(state)
+    }
+
+    fn allowed(&self, state: StateID) -> Vec<u32> {
+        (0..self.vocabulary.len() as u32)
+            .filter(|&id| {
+                if self.vocabulary.is_eos(id) {
+                    self.accepts(state)
+                } else {
+                    self.walk_token(state, id)
+                        .is_some_and(|next| self.viable.contains(&next))
+                }
+            })
+            .collect()
+    }
+}
+
+fn regex_strategy() -> impl Strategy<Value = String> {
+    let leaf = prop_oneof![
+        Just("a".to_string()),
+        Just("b".to_string()),
+        Just("c".to_string()),
+        Just("é".to_string()),
+        Just("[ab]".to_string()),
+        Just("[^a]".to_string()),
+    ];
+    leaf.prop_recursive(4, 24, 3, |inner| {
+        prop_oneof![
+            (inner.clone(), inner.clone()).prop_map(|(a, b)| format!("{a}{b}")),
+            (inner.clone(), inner.clone()).prop_map(|(a, b)| format!("(?:{a}|{b})")),
+            inner.clone().prop_map(|a| format!("(?:{a})*")),
+            inner.clone().prop_map(|a| format!("(?:{a})?")),
+            inner.prop_map(|a| format!("(?:{a}){{1,3}}")),
+        ]
+    })
+}
+
+fn token_strategy() -> impl Strategy<Value = Vec<u8>> {
+    prop::collection::vec(
+        prop_oneof![
+            Just(b'a'),
+            Just(b'b'),
+            Just(b'c'),
+            Just(b'd'),
+            Just(0xC3u8),
+            Just(0xA9u8),
+        ],
+        1..4,
+    )
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(200))]
+
+    /// Along a random path through the guide, every mask equals the brute-force allowed set.
+    #[test]
+    fn masks_match_the_reference(
+        pattern in regex_strategy(),
+        tokens in prop::collection::vec(token_strategy(), 1..14),
+        choices in prop::collection::vec(any::<prop::sample::Index>(), 12),
+    ) {
+        let mut list: Vec<Option<Vec<u8>>> = tokens.into_iter().map(Some).collect();
+        list.push(None);
+        let eos = list.len() as u32 - 1;
+        let v = Arc::new(Vocabulary::new(list, vec![eos]).unwrap());
+        let reference = Reference::new(&pattern, &v);
+        let built = TokenIndex::build(&Constraint::Regex(pattern.clone()), &v, &CompileOptions::default());
+        let Ok(built) = built else {
+            // Refused only when no token sequence can match.
+            prop_assert!(!reference.viable.contains(&reference.start()), "{pattern}: {:?}", built.err());
+            return Ok(());
+        };
+        prop_assert!(reference.viable.contains(&reference.start()));
+        let mut guide = Guide::new(Arc::new(built));
+        let mut state = reference.start();
+        for choice in choices {
+            let expected = reference.allowed(state);
+            prop_assert_eq!(allowed(&guide), expected.clone(), "pattern {}", pattern);
+            prop_assert_eq!(guide.is_accepting(), reference.accepts(state));
+            let text: Vec<u32> = expected.iter().copied().filter(|&t| t != eos).collect();
+            prop_assert_eq!(guide.is_finished(), reference.accepts(state) && text.is_empty());
+            if text.is_empty() {
+                break;
+            }
+            let token = *choice.get(&text);
+            guide.advance(token).unwrap();
+            state = reference.walk_token(state, token).unwrap();
+        }
+    }
+}

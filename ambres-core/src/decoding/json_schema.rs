@@ -1,1 +1,0 @@
-//! JSON Schema → regex (placeholder module; the compiler lands with the decoding engine).

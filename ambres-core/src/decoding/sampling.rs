@@ -1,0 +1,165 @@
+//! Choosing a token from (masked) logits: greedy, or temperature + top-p with a seeded generator.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::model::Sampling;
+
+/// Picks the next token from a logit vector, reproducibly.
+///
+/// Logits of `-inf` (masked) and NaN are never chosen. Greedy takes the largest logit, the lowest id on
+/// ties. Temperature sampling divides by the temperature, keeps the smallest set of most likely tokens
+/// whose probability reaches `top_p` (ties by lowest id), and draws from it with a ChaCha8 generator seeded
+/// from the settings; a temperature that is not a positive finite number acts as greedy. Cost: one pass
+/// for greedy; for sampling, a sort of the finite logits only (after masking, usually few).
+#[derive(Clone, Debug)]
+pub struct Sampler {
+    sampling: Sampling,
+    rng: ChaCha8Rng,
+}
+
+impl Sampler {
+    /// A sampler for `sampling` (the generator is seeded from its seed; greedy uses none).
+    pub fn new(sampling: Sampling) -> Self {
+        let seed = match sampling {
+            Sampling::Temperature { seed, .. } => seed,
+            _ => 0,
+        };
+        Sampler {
+            sampling,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// The chosen token id, or `None` when no logit is finite.
+    pub fn sample(&mut self, logits: &[f32]) -> Option<u32> {
+        match self.sampling {
+            Sampling::Temperature {
+                temperature, top_p, ..
+            } if temperature.is_finite() && temperature > 0.0 => {
+                self.sample_temperature(logits, temperature, top_p)
+            }
+            _ => greedy(logits),
+        }
+    }
+
+    fn sample_temperature(&mut self, logits: &[f32], temperature: f32, top_p: f32) -> Option<u32> {
+        let mut candidates: Vec<(u32, f32)> = logits
+            .iter()
+            .enumerate()
+            .filter(|(_, l)| l.is_finite())
+            .map(|(id, &l)| (id as u32, l / temperature))
+            .collect();
+        if candidates.is_empty() {
+            return None;
+        }
+        candidates.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        let top = candidates[0].1;
+        let weights: Vec<f64> = candidates
+            .iter()
+            .map(|&(_, l)| ((l - top) as f64).exp())
+            .collect();
+        let total: f64 = weights.iter().sum();
+        let top_p = if top_p.is_finite() {
+            top_p.clamp(0.0, 1.0)
+        } else {
+            1.0
+        } as f64;
+        let mut kept = 0;
+        let mut mass = 0.0;
+        for weight in &weights {
+            kept += 1;
+            mass += weight / total;
+            if mass >= top_p {
+                break;
+            }
+        }
+        let kept_total: f64 = weights[..kept].iter().sum();
+        let mut draw = self.rng.random::<f64>() * kept_total;
+        for (at, weight) in weights[..kept].iter().enumerate() {
+            if draw < *weight {
+                return Some(candidates[at].0);
+            }
+            draw -= weight;
+        }
+        Some(candidates[kept - 1].0)
+    }
+}
+
+fn greedy(logits: &[f32]) -> Option<u32> {
+    let mut best: Option<(u32, f32)> = None;
+    for (id, &logit) in logits.iter().enumerate() {
+        if !logit.is_finite() {
+            continue;
+        }
+        if best.is_none_or(|(_, b)| logit > b) {
+            best = Some((id as u32, logit));
+        }
+    }
+    best.map(|(id, _)| id)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const NEG: f32 = f32::NEG_INFINITY;
+
+    #[test]
+    fn greedy_takes_max_and_lowest_id_on_ties() {
+        let mut s = Sampler::new(Sampling::Greedy);
+        assert_eq!(s.sample(&[0.0, 3.0, 1.0, 3.0]), Some(1));
+        assert_eq!(s.sample(&[NEG, NEG, -5.0]), Some(2));
+        assert_eq!(s.sample(&[NEG, f32::NAN]), None);
+        assert_eq!(s.sample(&[]), None);
+    }
+
+    fn temperature(t: f32, top_p: f32, seed: u64) -> Sampler {
+        Sampler::new(Sampling::Temperature {
+            temperature: t,
+            top_p,
+            seed,
+        })
+    }
+
+    #[test]
+    fn seeded_sampling_is_reproducible_and_respects_masks() {
+        let logits = [1.0, NEG, 1.0, 0.5, NEG];
+        let draws = |seed| {
+            let mut s = temperature(1.0, 1.0, seed);
+            (0..200)
+                .map(|_| s.sample(&logits).unwrap())
+                .collect::<Vec<_>>()
+        };
+        let a = draws(7);
+        assert_eq!(a, draws(7));
+        assert_ne!(a, draws(8));
+        assert!(a.iter().all(|&id| id == 0 || id == 2 || id == 3));
+        for id in [0, 2, 3] {
+            assert!(a.contains(&id), "token {id} never drawn in 200 tries");
+        }
+        assert_eq!(temperature(1.0, 1.0, 1).sample(&[NEG, NEG]), None);
+    }
+
+    #[test]
+    fn top_p_keeps_the_nucleus() {
+        // Probabilities ≈ 0.88, 0.12, 0.00…: top_p 0.5 keeps only the first.
+        let logits = [2.0, 0.0, -8.0];
+        let mut s = temperature(1.0, 0.5, 3);
+        assert!((0..100).all(|_| s.sample(&logits) == Some(0)));
+        // A tiny temperature is nearly greedy; a non-positive one is greedy.
+        let mut s = temperature(0.0, 1.0, 3);
+        assert_eq!(s.sample(&[0.0, 1.0, 1.0]), Some(1));
+    }
+
+    #[test]
+    fn frequencies_follow_the_softmax() {
+        // p(0) = e / (e + 1) ≈ 0.731.
+        let logits = [1.0, 0.0];
+        let mut s = temperature(1.0, 1.0, 42);
+        let n = 20_000;
+        let zeros = (0..n).filter(|_| s.sample(&logits) == Some(0)).count();
+        let p = zeros as f64 / n as f64;
+        assert!((p - 0.731).abs() < 0.02, "p = {p}");
+    }
+}
