@@ -1,7 +1,48 @@
-//! Data: scene annotations, the released AmbRes dataset layout, and the simulated tabletop generator.
+//! Data: scene annotations, the released AmbRes dataset layout, the simulated tabletop generator and
+//! task expansion.
+//!
+//! # Folder layout
+//!
+//! ```text
+//! DIR/
+//!   train/  test/                    one folder per split (any name; a folder with a data.json is a split)
+//!     data.json                      expanded samples, the released format:
+//!                                    [{"id", "obj_list", "task_description", "ambiguity_bool",
+//!                                      "task_objects", "task_objects_gt"}, …]; this project adds
+//!                                    "ambiguity_kind" ("clear" | "colour" | "instance")
+//!     scenes.json                    per-image records: [{"id", "obj_list", "ambiguity_map", "tasks"}, …]
+//!                                    with "{placeholder}" templates (optional when reading)
+//!     {id}.png | .jpeg | .jpg        the image (required for every sample id)
+//!     {id}.annotation.json           SceneAnnotation: objects with classes, colours, pixel centres,
+//!                                    instance ids; ambiguity map (optional; the mock oracle reads it)
+//!     {id}.mask.png                  instance ids, 8- or 16-bit grey, 0 = background (optional)
+//!     {id}.depth.png                 depth, 16-bit grey, metres = value × depth_unit_m, 0 = unknown
+//!                                    (optional; needs {id}.scene.json)
+//!     {id}.scene.json                {"intrinsics": {fx, fy, cx, cy}, "depth_unit_m", "objects": [poses]}
+//!                                    (optional)
+//! ```
+//!
+//! [`Dataset::load`] reads such a folder and checks it: a missing image, bad JSON, or a sample naming an
+//! object that is not in its `obj_list` (ground truth) or its image's ambiguity map (as the task says it)
+//! is an [`Error::Dataset`](crate::Error::Dataset). [`generate_dataset`] writes one from simulated
+//! tabletop scenes.
 
 mod annotation;
+mod expand;
+mod format;
+mod generate;
+mod loader;
+mod masks;
+mod stats;
 pub mod tabletop;
 
 pub use annotation::{SceneAnnotation, SceneObject};
+pub use expand::{ExpansionConfig, check_record, expand, kind_of};
+pub use format::{AmbiguityKind, ImageRecord, Sample, placeholders};
+pub use generate::{DEPTH_UNIT_M, GeneratedSummary, GeneratorConfig, generate_dataset};
+pub use loader::{
+    DATA_FILE, Dataset, IMAGE_EXTENSIONS, RECORDS_FILE, SceneFiles, SceneGeometry, Split,
+};
+pub use masks::InstanceMasks;
+pub use stats::{SplitStats, StatsTable, dataset_stats};
 pub use tabletop::{TabletopConfig, TabletopScene};
