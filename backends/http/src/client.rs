@@ -1,0 +1,483 @@
+//! [`HttpVlm`]: the [`Vlm`] over an OpenAI-compatible server.
+
+use std::fmt;
+use std::sync::Arc;
+use std::time::{Duration, SystemTime};
+
+use ambres_core::decoding::Constraint;
+use ambres_core::model::{Capabilities, ChatReply, ChatRequest, Content, Vlm};
+use ambres_core::{Error, Result};
+use async_trait::async_trait;
+use bytes::Bytes;
+use reqwest::header::{AUTHORIZATION, CONTENT_TYPE, HeaderValue, RETRY_AFTER};
+use serde_json::Value;
+use tokio::sync::{OnceCell, Semaphore};
+
+use crate::config::{ApiKey, ENV_BASE_URL, Endpoints, HttpVlmBuilder};
+use crate::failure::{Failure, FailureKind, TransportOutcome, classify, server_message};
+use crate::images::{ImageCache, ImageEncoding, encode};
+use crate::retry::{Backoff, Decision, parse_retry_after};
+use crate::server::{self, ModelList, OwnerKind, ServerKind};
+use crate::validate::CheckerCache;
+use crate::wire::{self, ImageTable, WireFinish, image_key};
+
+/// What detection (or the settings) decided about the server.
+#[derive(Clone, Debug, PartialEq, Eq)]
+struct Resolved {
+    kind: ServerKind,
+    model: String,
+}
+
+/// A [`Vlm`] served over HTTP by an OpenAI-compatible server: vLLM (e.g. Molmo), llama.cpp's
+/// `llama-server`, Ollama, or OpenAI itself.
+///
+/// Every request is sent with the server's form of constrained output and every reply is validated against
+/// the constraint before it is returned (a server that ignores it yields `Error::SchemaViolation` with the
+/// raw text). Requests are limited to `max_concurrent` in flight, retried per the [`RetryPolicy`]
+/// (crate::RetryPolicy), and cancelled when their future is dropped (the connection is closed, the slot
+/// freed). Cheap to share: hold it in an `Arc`.
+pub struct HttpVlm {
+    http: reqwest::Client,
+    endpoints: Endpoints,
+    auth: Option<HeaderValue>,
+    key: Option<ApiKey>,
+    model: Option<String>,
+    kind: Option<ServerKind>,
+    resolved: OnceCell<Resolved>,
+    limit: Semaphore,
+    backoff: Backoff,
+    checkers: CheckerCache,
+    images: ImageCache,
+    image_downscale: u32,
+    image_encoding: ImageEncoding,
+    connect_timeout: Duration,
+    timeout: Duration,
+    probe_timeout: Duration,
+}
+
+impl fmt::Debug for HttpVlm {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("HttpVlm")
+            .field("base_url", &self.endpoints.api)
+            .field("model", &self.model)
+            .field("server_kind", &self.kind)
+            .field("api_key", &self.key.as_ref().map(|_| "<redacted>"))
+            .field("max_concurrent", &self.limit.available_permits())
+            .finish_non_exhaustive()
+    }
+}
+
+/// How one attempt failed.
+enum AttemptError {
+    Timeout { connecting: bool },
+    Failed(Failure, Option<Duration>),
+}
+
+impl HttpVlm {
+    /// A builder with the defaults.
+    pub fn builder() -> HttpVlmBuilder {
+        HttpVlmBuilder::new()
+    }
+
+    /// A client configured from `AMBRES_HTTP_BASE_URL`, `AMBRES_HTTP_API_KEY`, `AMBRES_HTTP_MODEL` (and
+    /// `AMBRES_HTTP_SERVER_KIND`).
+    pub fn from_env() -> Result<HttpVlm> {
+        HttpVlmBuilder::from_env()?.build()
+    }
+
+    pub(crate) fn from_builder(b: HttpVlmBuilder) -> Result<HttpVlm> {
+        b.check()?;
+        let Some(base_url) = b.base_url.as_deref() else {
+            return Err(Error::config(format!(
+                "no server base URL; set {ENV_BASE_URL} (e.g. http://localhost:8000/v1)"
+            )));
+        };
+        let endpoints = Endpoints::parse(base_url)?;
+        let auth = match &b.api_key {
+            Some(key) => {
+                let mut value = HeaderValue::from_str(&format!("Bearer {}", key.expose()))
+                    .map_err(|_| {
+                        Error::config("the API key holds characters not allowed in an HTTP header")
+                    })?;
+                value.set_sensitive(true);
+                Some(value)
+            }
+            None => None,
+        };
+        let http = reqwest::Client::builder()
+            .connect_timeout(b.connect_timeout)
+            .timeout(b.timeout)
+            .pool_max_idle_per_host(b.max_concurrent)
+            .user_agent(concat!("ambres-http/", env!("CARGO_PKG_VERSION")))
+            .build()
+            .map_err(|e| Error::Config {
+                reason: format!("could not set up the HTTP client: {}", e.without_url()),
+            })?;
+        let resolved = OnceCell::new();
+        if let (Some(kind), Some(model)) = (b.server_kind, &b.model) {
+            // Both known: nothing to detect.
+            let _ = resolved.set(Resolved {
+                kind,
+                model: model.clone(),
+            });
+        }
+        Ok(HttpVlm {
+            http,
+            endpoints,
+            auth,
+            key: b.api_key,
+            model: b.model,
+            kind: b.server_kind,
+            resolved,
+            limit: Semaphore::new(b.max_concurrent),
+            backoff: Backoff::new(b.retry, b.jitter_seed),
+            checkers: CheckerCache::default(),
+            images: ImageCache::default(),
+            image_downscale: b.image_downscale,
+            image_encoding: b.image_encoding,
+            connect_timeout: b.connect_timeout,
+            timeout: b.timeout,
+            probe_timeout: b.probe_timeout,
+        })
+    }
+
+    /// The server kind in use, detecting it now when it was not set (see [`crate::server`] for the probes).
+    pub async fn detect(&self) -> Result<ServerKind> {
+        Ok(self.resolve().await?.kind)
+    }
+
+    /// The model name in use (configured, or the first the server lists).
+    pub async fn model(&self) -> Result<String> {
+        Ok(self.resolve().await?.model.clone())
+    }
+
+    async fn resolve(&self) -> Result<&Resolved> {
+        self.resolved
+            .get_or_try_init(|| async {
+                let (kind, listed) = match self.kind {
+                    Some(kind) => (kind, None),
+                    None => {
+                        let (kind, list) = self.probe_kind().await?;
+                        tracing::info!(server = %self.endpoints.target, kind = %kind, "detected server kind");
+                        (kind, list)
+                    }
+                };
+                let model = match (&self.model, listed) {
+                    (Some(model), _) => model.clone(),
+                    (None, Some(list)) => first_model(list)?,
+                    (None, None) => {
+                        let list = match self.probe(&self.endpoints.models()).await? {
+                            Some(json) => ModelList::from_json(&json),
+                            None => ModelList::default(),
+                        };
+                        first_model(list)?
+                    }
+                };
+                Ok(Resolved { kind, model })
+            })
+            .await
+    }
+
+    async fn probe_kind(&self) -> Result<(ServerKind, Option<ModelList>)> {
+        let list = self
+            .probe(&self.endpoints.models())
+            .await?
+            .map(|json| ModelList::from_json(&json));
+        let owner = list.as_ref().and_then(ModelList::owner_kind);
+        let kind = match owner {
+            Some(OwnerKind::Vllm) => {
+                server::vllm_kind(self.probe(&self.endpoints.vllm_version()).await?.as_ref())
+            }
+            Some(OwnerKind::LlamaServer) => ServerKind::LlamaServer,
+            None => {
+                if server::is_ollama_version(
+                    self.probe(&self.endpoints.ollama_version()).await?.as_ref(),
+                ) {
+                    ServerKind::Ollama
+                } else if server::is_llama_props(
+                    self.probe(&self.endpoints.llama_props()).await?.as_ref(),
+                ) {
+                    ServerKind::LlamaServer
+                } else {
+                    ServerKind::OpenAi
+                }
+            }
+        };
+        Ok((kind, list))
+    }
+
+    /// One detection `GET`: the JSON body on 2xx, `None` when not decisive, an error when nothing would work.
+    async fn probe(&self, url: &str) -> Result<Option<Value>> {
+        let mut request = self.http.get(url).timeout(self.probe_timeout);
+        if let Some(auth) = &self.auth {
+            request = request.header(AUTHORIZATION, auth.clone());
+        }
+        let response = match request.send().await {
+            Ok(response) => response,
+            Err(e) => {
+                return match classify(e, &self.endpoints.target) {
+                    TransportOutcome::Timeout { .. } => Ok(None),
+                    TransportOutcome::Failed(f) if f.kind == FailureKind::Transport => Ok(None),
+                    TransportOutcome::Failed(f) => Err(f.into_error(1)),
+                };
+            }
+        };
+        let status = response.status().as_u16();
+        if status == 401 || status == 403 {
+            let body = response.bytes().await.unwrap_or_default();
+            let message = format!(
+                "{} refused the request with {status}: {}",
+                self.endpoints.target,
+                server_message(&body, self.secret())
+            );
+            return Err(Failure::new(FailureKind::HttpStatus, message)
+                .with_status(status)
+                .into_error(1));
+        }
+        if !response.status().is_success() {
+            return Ok(None);
+        }
+        Ok(response
+            .bytes()
+            .await
+            .ok()
+            .and_then(|body| serde_json::from_slice(&body).ok()))
+    }
+
+    fn secret(&self) -> Option<&str> {
+        self.key.as_ref().map(ApiKey::expose)
+    }
+
+    /// Encodes the request's images (each distinct observation once, from the cache when seen before) on a
+    /// blocking thread.
+    async fn encode_images(&self, request: &ChatRequest) -> Result<ImageTable> {
+        let mut table = ImageTable::new();
+        let mut missing = Vec::new();
+        for message in &request.messages {
+            for part in &message.content {
+                let Content::Image(observation) = part else {
+                    continue;
+                };
+                let key = image_key(observation);
+                if table.contains_key(&key) || missing.iter().any(|o| image_key(o) == key) {
+                    continue;
+                }
+                match self.images.get(observation) {
+                    Some(encoded) => {
+                        table.insert(key, encoded);
+                    }
+                    None => missing.push(Arc::clone(observation)),
+                }
+            }
+        }
+        if missing.is_empty() {
+            return Ok(table);
+        }
+        let (downscale, encoding) = (self.image_downscale, self.image_encoding);
+        let encoded = tokio::task::spawn_blocking(move || {
+            missing
+                .into_iter()
+                .map(|obs| encode(&obs, downscale, encoding).map(|e| (obs, Arc::new(e))))
+                .collect::<Result<Vec<_>>>()
+        })
+        .await
+        .map_err(|e| Error::model("http", format!("image encoding thread failed: {e}")))??;
+        for (observation, image) in encoded {
+            self.images.put(&observation, Arc::clone(&image));
+            table.insert(image_key(&observation), image);
+        }
+        Ok(table)
+    }
+
+    /// One `POST`, holding a concurrency slot for its duration.
+    async fn attempt(&self, url: &str, body: Bytes) -> Result<Bytes, AttemptError> {
+        let _slot = self.limit.acquire().await.map_err(|_| {
+            AttemptError::Failed(Failure::new(FailureKind::Transport, "client closed"), None)
+        })?;
+        let mut request = self
+            .http
+            .post(url)
+            .header(CONTENT_TYPE, "application/json")
+            .body(body);
+        if let Some(auth) = &self.auth {
+            request = request.header(AUTHORIZATION, auth.clone());
+        }
+        let transport = |e: reqwest::Error| match classify(e, &self.endpoints.target) {
+            TransportOutcome::Timeout { connecting } => AttemptError::Timeout { connecting },
+            TransportOutcome::Failed(f) => AttemptError::Failed(f, None),
+        };
+        let response = request.send().await.map_err(transport)?;
+        let status = response.status();
+        if status.is_success() {
+            return response.bytes().await.map_err(transport);
+        }
+        let retry_after = response
+            .headers()
+            .get(RETRY_AFTER)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| parse_retry_after(v, SystemTime::now()));
+        let body = response.bytes().await.unwrap_or_default();
+        let message = format!(
+            "{} answered {status}: {}",
+            self.endpoints.target,
+            server_message(&body, self.secret())
+        );
+        Err(AttemptError::Failed(
+            Failure::new(FailureKind::HttpStatus, message).with_status(status.as_u16()),
+            retry_after,
+        ))
+    }
+
+    /// Sends `body` to `url` with retries; the response body and the number of attempts.
+    async fn exchange(&self, url: &str, body: Bytes) -> Result<(Bytes, u32)> {
+        let mut retry = 0u32;
+        loop {
+            let failure = match self.attempt(url, body.clone()).await {
+                Ok(bytes) => return Ok((bytes, retry + 1)),
+                Err(AttemptError::Timeout { connecting: true }) => {
+                    return Err(Error::Timeout {
+                        what: format!("connecting to {}", self.endpoints.target),
+                        after: self.connect_timeout,
+                    });
+                }
+                Err(AttemptError::Timeout { connecting: false }) => {
+                    return Err(Error::Timeout {
+                        what: format!("chat completion from {}", self.endpoints.target),
+                        after: self.timeout,
+                    });
+                }
+                Err(AttemptError::Failed(failure, retry_after)) => {
+                    if !failure.retryable() {
+                        return Err(failure.into_error(retry + 1));
+                    }
+                    match self.backoff.decide(retry, retry_after) {
+                        Decision::RetryAfter(wait) => {
+                            tracing::warn!(
+                                server = %self.endpoints.target,
+                                attempt = retry + 1,
+                                status = failure.status,
+                                kind = %failure.kind,
+                                wait_ms = wait.as_millis() as u64,
+                                "chat completion failed; retrying"
+                            );
+                            tokio::time::sleep(wait).await;
+                            retry += 1;
+                            continue;
+                        }
+                        Decision::Exhausted => failure,
+                        Decision::TooLongAsked(asked) => Failure {
+                            message: format!(
+                                "{} (the server asked to retry after {} s, more than max_retry_after)",
+                                failure.message,
+                                asked.as_secs()
+                            ),
+                            ..failure
+                        },
+                    }
+                }
+            };
+            return Err(failure.into_error(retry + 1));
+        }
+    }
+}
+
+fn first_model(list: ModelList) -> Result<String> {
+    list.ids.into_iter().next().ok_or_else(|| {
+        Error::config(
+            "no model name was given and the server lists none; set AMBRES_HTTP_MODEL (or with_model)",
+        )
+    })
+}
+
+#[async_trait]
+impl Vlm for HttpVlm {
+    fn name(&self) -> String {
+        match (self.resolved.get(), &self.model) {
+            (Some(r), _) => format!("http:{}", r.model),
+            (None, Some(model)) => format!("http:{model}"),
+            (None, None) => format!("http:{}", self.endpoints.target),
+        }
+    }
+
+    /// Images, log-probabilities and JSON Schemas always; regexes only on vLLM (a kind still to be detected
+    /// counts as not enforcing them until [`HttpVlm::detect`] has run).
+    fn capabilities(&self) -> Capabilities {
+        let kind = self.resolved.get().map(|r| r.kind).or(self.kind);
+        Capabilities::default()
+            .with_images(true)
+            .with_logprobs(true)
+            .with_json_schema(true)
+            .with_regex(kind.is_some_and(ServerKind::enforces_regex))
+            .with_server_side_constraints(true)
+            .with_deterministic(false)
+    }
+
+    async fn chat(&self, request: ChatRequest) -> Result<ChatReply> {
+        if request.max_tokens == 0 {
+            return Err(Error::config("max_tokens must be at least 1"));
+        }
+        if request.messages.is_empty() {
+            return Err(Error::config("a chat request needs at least one message"));
+        }
+        let checker = match &request.constraint {
+            Some(constraint) => Some(self.checkers.get(constraint)?),
+            None => None,
+        };
+        let resolved = self.resolve().await?;
+        if matches!(request.constraint, Some(Constraint::Regex(_)))
+            && !resolved.kind.enforces_regex()
+        {
+            return Err(Error::unsupported(format!(
+                "regex constraints on a {} server (only vLLM enforces them)",
+                resolved.kind
+            )));
+        }
+        let images = self.encode_images(&request).await?;
+        let (url, body) = match resolved.kind {
+            ServerKind::Ollama => (
+                self.endpoints.ollama_chat(),
+                wire::ollama_body(&resolved.model, &request, &images),
+            ),
+            kind => (
+                self.endpoints.chat_completions(),
+                wire::openai_body(kind, &resolved.model, &request, &images),
+            ),
+        };
+        drop(images);
+        let (bytes, attempts) = self.exchange(&url, Bytes::from(body)).await?;
+        let parsed = match resolved.kind {
+            ServerKind::Ollama => wire::parse_ollama(&bytes),
+            _ => wire::parse_openai(&bytes, self.secret()),
+        }
+        .map_err(|f| f.into_error(attempts))?;
+        let finish = match parsed.finish {
+            WireFinish::Done(finish) => finish,
+            WireFinish::Length => {
+                return Err(Error::Truncated {
+                    max_tokens: request.max_tokens,
+                    partial: parsed.text,
+                });
+            }
+            WireFinish::Other(reason) => {
+                return Err(Failure::new(
+                    FailureKind::Refused,
+                    format!("the server stopped the reply with finish_reason {reason:?}"),
+                )
+                .into_error(attempts));
+            }
+        };
+        if let Some(checker) = checker {
+            checker.check(&parsed.text)?;
+        }
+        let mut reply = ChatReply::new(parsed.text, finish);
+        reply.logprobs = parsed.logprobs;
+        reply.generated_tokens = parsed.generated_tokens;
+        if request.top_logprobs.is_some() && reply.logprobs.is_none() {
+            return Err(Error::unsupported(format!(
+                "log-probabilities from this {} server (it sent none)",
+                resolved.kind
+            )));
+        }
+        Ok(reply)
+    }
+}

@@ -1,0 +1,265 @@
+//! Which server is on the other end, and so which request form asks it for constrained output.
+//!
+//! # Auto-detection
+//!
+//! When no [`ServerKind`] is set, the first request (or [`crate::HttpVlm::detect`]) probes the server with
+//! up to four short `GET`s, in this order, and stops at the first that decides:
+//!
+//! 1. `{base}/models` (`/v1/models`): an entry `owned_by: "vllm"` means vLLM, then `{root}/version` tells
+//!    its version (below 0.12 → [`ServerKind::VllmLegacy`], else or unknown → [`ServerKind::Vllm`]);
+//!    `owned_by: "llamacpp"` means [`ServerKind::LlamaServer`]. The listed model ids are kept: when no model
+//!    name was configured, the first one is used.
+//! 2. `{root}/api/version` answering `{"version": …}` means [`ServerKind::Ollama`].
+//! 3. `{root}/props` answering with `default_generation_settings` means [`ServerKind::LlamaServer`] (older
+//!    builds that do not fill `owned_by`).
+//! 4. Otherwise [`ServerKind::OpenAi`] (the standard `response_format`).
+//!
+//! `{root}` is the base URL without its trailing `/v1`. A probe that answers 404, times out or returns
+//! something else is simply not decisive; a refused connection, a DNS failure, or 401/403 ends detection
+//! with that error (nothing else would work either). The result is cached for the client's life.
+
+use std::fmt;
+use std::str::FromStr;
+
+use ambres_core::{Error, Result};
+use serde_json::Value;
+
+/// The kind of OpenAI-compatible server, which decides how constraints are sent.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum ServerKind {
+    /// OpenAI or any generic compatible server: `response_format: {type: "json_schema", …}`. No regex.
+    OpenAi,
+    /// vLLM 0.12 and later: `structured_outputs: {json | regex}` (JSON Schema and regex, e.g. Molmo's
+    /// point syntax).
+    Vllm,
+    /// vLLM before 0.12: `guided_json` / `guided_regex` (later versions ignore these silently, which
+    /// validation then reports as a schema violation).
+    VllmLegacy,
+    /// llama.cpp's `llama-server`: `json_schema`. No regex.
+    LlamaServer,
+    /// Ollama, through its native `/api/chat` with `format`. No regex.
+    Ollama,
+}
+
+impl ServerKind {
+    /// Every kind, in the order of [`ServerKind::as_str`] names listed in errors.
+    pub const ALL: [ServerKind; 5] = [
+        ServerKind::OpenAi,
+        ServerKind::Vllm,
+        ServerKind::VllmLegacy,
+        ServerKind::LlamaServer,
+        ServerKind::Ollama,
+    ];
+
+    /// The setting's name: `openai`, `vllm`, `vllm-legacy`, `llama-server`, `ollama`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ServerKind::OpenAi => "openai",
+            ServerKind::Vllm => "vllm",
+            ServerKind::VllmLegacy => "vllm-legacy",
+            ServerKind::LlamaServer => "llama-server",
+            ServerKind::Ollama => "ollama",
+        }
+    }
+
+    /// Whether this server enforces regex constraints (only vLLM does; elsewhere a regex constraint is
+    /// refused with `Error::Unsupported`).
+    pub fn enforces_regex(self) -> bool {
+        matches!(self, ServerKind::Vllm | ServerKind::VllmLegacy)
+    }
+
+    /// Parses a setting that may also be `auto` (→ `None`: detect).
+    pub fn parse_setting(text: &str) -> Result<Option<ServerKind>> {
+        if text.trim().eq_ignore_ascii_case("auto") {
+            Ok(None)
+        } else {
+            text.parse().map(Some)
+        }
+    }
+}
+
+impl fmt::Display for ServerKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for ServerKind {
+    type Err = Error;
+
+    fn from_str(text: &str) -> Result<Self> {
+        let lower = text.trim().to_ascii_lowercase();
+        let kind = match lower.as_str() {
+            "openai" | "generic" => ServerKind::OpenAi,
+            "vllm" => ServerKind::Vllm,
+            "vllm-legacy" => ServerKind::VllmLegacy,
+            "llama-server" | "llamacpp" | "llama.cpp" | "llama-cpp" => ServerKind::LlamaServer,
+            "ollama" => ServerKind::Ollama,
+            _ => {
+                let names: Vec<&str> = ServerKind::ALL.iter().map(|k| k.as_str()).collect();
+                return Err(Error::config(format!(
+                    "unknown server kind {text:?}; expected auto or one of {}",
+                    names.join(", ")
+                )));
+            }
+        };
+        Ok(kind)
+    }
+}
+
+/// What a probe of `/v1/models` says.
+#[derive(Debug, Default, PartialEq, Eq)]
+pub(crate) struct ModelList {
+    /// `data[].id`, in order.
+    pub(crate) ids: Vec<String>,
+    /// `data[].owned_by`, in order, where present.
+    pub(crate) owners: Vec<String>,
+}
+
+impl ModelList {
+    pub(crate) fn from_json(json: &Value) -> ModelList {
+        let mut list = ModelList::default();
+        for entry in json
+            .get("data")
+            .and_then(Value::as_array)
+            .into_iter()
+            .flatten()
+        {
+            if let Some(id) = entry.get("id").and_then(Value::as_str) {
+                list.ids.push(id.to_string());
+            }
+            if let Some(owner) = entry.get("owned_by").and_then(Value::as_str) {
+                list.owners.push(owner.to_ascii_lowercase());
+            }
+        }
+        list
+    }
+
+    /// The server kind the owners reveal, if they do.
+    pub(crate) fn owner_kind(&self) -> Option<OwnerKind> {
+        if self.owners.iter().any(|o| o == "vllm") {
+            Some(OwnerKind::Vllm)
+        } else if self
+            .owners
+            .iter()
+            .any(|o| o == "llamacpp" || o == "llama.cpp")
+        {
+            Some(OwnerKind::LlamaServer)
+        } else {
+            None
+        }
+    }
+}
+
+/// A kind decided by `owned_by`, before vLLM's version is known.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum OwnerKind {
+    Vllm,
+    LlamaServer,
+}
+
+/// vLLM's request form from its `/version` reply (`{"version": "0.11.2"}`); unknown → the current one.
+pub(crate) fn vllm_kind(version: Option<&Value>) -> ServerKind {
+    let text = version
+        .and_then(|v| v.get("version"))
+        .and_then(Value::as_str)
+        .unwrap_or("");
+    let mut parts = text.split(['.', '+', '-']).map(|p| p.parse::<u32>());
+    match (parts.next(), parts.next()) {
+        (Some(Ok(0)), Some(Ok(minor))) if minor < 12 => ServerKind::VllmLegacy,
+        _ => ServerKind::Vllm,
+    }
+}
+
+/// Whether an `/api/version` reply is Ollama's.
+pub(crate) fn is_ollama_version(reply: Option<&Value>) -> bool {
+    reply
+        .and_then(|v| v.get("version"))
+        .is_some_and(Value::is_string)
+}
+
+/// Whether a `/props` reply is llama-server's.
+pub(crate) fn is_llama_props(reply: Option<&Value>) -> bool {
+    reply.is_some_and(|v| v.get("default_generation_settings").is_some())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn names_round_trip_and_bad_names_list_the_good_ones() {
+        for kind in ServerKind::ALL {
+            assert_eq!(kind.as_str().parse::<ServerKind>().unwrap(), kind);
+            assert_eq!(
+                ServerKind::parse_setting(&kind.to_string()).unwrap(),
+                Some(kind)
+            );
+        }
+        assert_eq!(ServerKind::parse_setting("AUTO").unwrap(), None);
+        assert_eq!(
+            "llama.cpp".parse::<ServerKind>().unwrap(),
+            ServerKind::LlamaServer
+        );
+        let err = "tgi".parse::<ServerKind>().unwrap_err();
+        assert!(matches!(err, Error::Config { .. }));
+        assert!(err.to_string().contains("vllm-legacy"), "{err}");
+    }
+
+    #[test]
+    fn owners_decide_vllm_and_llama_server() {
+        let vllm = json!({"object": "list", "data": [{"id": "allenai/Molmo-7B-D-0924", "owned_by": "vllm"}]});
+        let list = ModelList::from_json(&vllm);
+        assert_eq!(list.ids, ["allenai/Molmo-7B-D-0924"]);
+        assert_eq!(list.owner_kind(), Some(OwnerKind::Vllm));
+        let llama = json!({"data": [{"id": "smol.gguf", "owned_by": "llamacpp"}]});
+        assert_eq!(
+            ModelList::from_json(&llama).owner_kind(),
+            Some(OwnerKind::LlamaServer)
+        );
+        let ollama = json!({"data": [{"id": "llava:7b", "owned_by": "library"}]});
+        assert_eq!(ModelList::from_json(&ollama).owner_kind(), None);
+        assert_eq!(
+            ModelList::from_json(&json!({"detail": "x"})),
+            ModelList::default()
+        );
+    }
+
+    #[test]
+    fn vllm_versions() {
+        assert_eq!(
+            vllm_kind(Some(&json!({"version": "0.11.2"}))),
+            ServerKind::VllmLegacy
+        );
+        assert_eq!(
+            vllm_kind(Some(&json!({"version": "0.6.3.post1"}))),
+            ServerKind::VllmLegacy
+        );
+        assert_eq!(
+            vllm_kind(Some(&json!({"version": "0.12.0"}))),
+            ServerKind::Vllm
+        );
+        assert_eq!(
+            vllm_kind(Some(&json!({"version": "1.0.0"}))),
+            ServerKind::Vllm
+        );
+        assert_eq!(
+            vllm_kind(Some(&json!({"version": "0.13.0+cu128"}))),
+            ServerKind::Vllm
+        );
+        assert_eq!(vllm_kind(None), ServerKind::Vllm);
+    }
+
+    #[test]
+    fn ollama_and_llama_props() {
+        assert!(is_ollama_version(Some(&json!({"version": "0.12.11"}))));
+        assert!(!is_ollama_version(Some(&json!({"detail": "Not Found"}))));
+        assert!(!is_ollama_version(None));
+        assert!(is_llama_props(Some(
+            &json!({"default_generation_settings": {}})
+        )));
+        assert!(!is_llama_props(Some(&json!({}))));
+    }
+}
