@@ -13,7 +13,11 @@ pub mod decoding;
 pub mod error;
 pub mod model;
 pub mod outputs;
+pub mod pointing;
+pub mod prompts;
 pub mod roles;
 pub mod scene;
+pub mod user;
+pub mod vlm_roles;
 
 pub use error::{Error, Result};

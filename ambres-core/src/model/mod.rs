@@ -1,11 +1,13 @@
 //! The model layer: one async trait, [`Vlm`], that every backend offers, and the synchronous
 //! [`TokenModel`] / [`TokenSession`] pair that local backends implement so that the one guided-decoding loop
-//! in `LocalVlm` drives them.
+//! in [`LocalVlm`] drives them.
 //!
 //! Remote backends implement [`Vlm`] directly (the server does the constrained decoding from the schema we
-//! send; the reply is validated). Local backends implement [`TokenModel`] and are wrapped in `LocalVlm`.
+//! send; the reply is validated). Local backends implement [`TokenModel`] and are wrapped in [`LocalVlm`].
 
-// `mod local;` (LocalVlm, the guided-decoding loop) is added with the decoding engine.
+mod local;
+
+pub use local::LocalVlm;
 
 use std::fmt::Debug;
 use std::sync::Arc;
@@ -328,7 +330,7 @@ impl<T: Vlm + ?Sized> Vlm for Arc<T> {
 
 /// A local model seen token by token: the synchronous half of the model layer.
 ///
-/// Backends (candle, ort, llama.cpp, mock) implement this; `LocalVlm` runs the guided-decoding loop over it.
+/// Backends (candle, ort, llama.cpp, mock) implement this; [`LocalVlm`] runs the guided-decoding loop over it.
 /// Methods may be slow (they run inference); they are always called on a blocking thread.
 pub trait TokenModel: Send + Sync + Debug + 'static {
     /// The per-request state.

@@ -1,0 +1,693 @@
+//! [`LocalVlm`]: the one guided-decoding loop, turning any [`TokenModel`] into a [`Vlm`].
+
+use std::fmt;
+use std::sync::Arc;
+
+use async_trait::async_trait;
+
+use super::{
+    Capabilities, ChatReply, ChatRequest, FinishReason, Sampling, StepLogprobs, TokenLogprob,
+    TokenModel, TokenSession, Vlm,
+};
+use crate::decoding::{self, CompileOptions, Constraint, Guide, Sampler, Vocabulary};
+use crate::error::{Error, Result};
+
+const BACKEND: &str = "local";
+
+/// A [`Vlm`] over a local [`TokenModel`]: prompt → session → logits → mask → sample → advance → … → text.
+///
+/// Each request runs on a blocking thread (`tokio::task::spawn_blocking` when a Tokio runtime is
+/// present, inline otherwise), never on the async executor. Constraints are compiled through
+/// [`decoding::compile`], whose process-wide cache builds each (constraint, vocabulary, options) index
+/// once; the first request with a new schema pays the index build (milliseconds to about a second for
+/// 150k-token vocabularies), later ones a lookup.
+///
+/// The loop, per generated token:
+/// 1. the session's logits are copied into a buffer reused across steps (entries past the vocabulary's
+///    length are ignored);
+/// 2. when log-probabilities are asked for, the top-k of the log-softmax of the *raw* logits (before any
+///    mask) and the chosen token's raw log-probability are recorded;
+/// 3. the guide's mask is applied (`-inf` for disallowed tokens; EOS only where the text is complete);
+/// 4. the sampler picks a token; EOS ends the reply;
+/// 5. the guide advances and the session accepts the token; the reply ends when the guide is finished,
+///    a stop string appears, or `max_tokens` is reached.
+///
+/// A constrained request cut off by `max_tokens` before its text is complete is [`Error::Truncated`];
+/// one whose text is already complete ends with [`FinishReason::Length`]. The text is decoded from the
+/// tokens' exact bytes as UTF-8 (lossy only if the whole reply is not valid UTF-8).
+pub struct LocalVlm<M: TokenModel> {
+    model: Arc<M>,
+    compile_options: CompileOptions,
+    name: Option<String>,
+}
+
+impl<M: TokenModel> Clone for LocalVlm<M> {
+    fn clone(&self) -> Self {
+        LocalVlm {
+            model: Arc::clone(&self.model),
+            compile_options: self.compile_options.clone(),
+            name: self.name.clone(),
+        }
+    }
+}
+
+impl<M: TokenModel> fmt::Debug for LocalVlm<M> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("LocalVlm")
+            .field("model", &self.model)
+            .field("compile_options", &self.compile_options)
+            .field("name", &self.name)
+            .finish()
+    }
+}
+
+impl<M: TokenModel> LocalVlm<M> {
+    /// A VLM over `model` with default [`CompileOptions`].
+    pub fn new(model: Arc<M>) -> Self {
+        LocalVlm {
+            model,
+            compile_options: CompileOptions::default(),
+            name: None,
+        }
+    }
+
+    /// Sets the options constraints are compiled with (whitespace policy, resource limits).
+    pub fn with_compile_options(mut self, options: CompileOptions) -> Self {
+        self.compile_options = options;
+        self
+    }
+
+    /// Overrides the name reported by [`Vlm::name`] (default: the model's name).
+    pub fn with_name(mut self, name: impl Into<String>) -> Self {
+        self.name = Some(name.into());
+        self
+    }
+
+    /// The wrapped model.
+    pub fn model(&self) -> &Arc<M> {
+        &self.model
+    }
+
+    /// The options constraints are compiled with.
+    pub fn compile_options(&self) -> &CompileOptions {
+        &self.compile_options
+    }
+
+    /// Checks a request against the model's capabilities and its own settings, before any work.
+    ///
+    /// Errors: [`Error::Unsupported`] for images on a model without image input, or log-probabilities
+    /// on a model that cannot give them; [`Error::Config`] for no messages, a non-positive or non-finite
+    /// temperature, a top-p outside (0, 1], or an empty stop string.
+    pub fn check(&self, request: &ChatRequest) -> Result<()> {
+        let caps = self.model.capabilities();
+        if request.has_images() && !caps.images {
+            return Err(Error::unsupported(format!(
+                "images: model `{}` takes text only",
+                self.model.name()
+            )));
+        }
+        if request.top_logprobs.is_some() && !caps.logprobs {
+            return Err(Error::unsupported(format!(
+                "log-probabilities: model `{}` does not give them",
+                self.model.name()
+            )));
+        }
+        if request.messages.is_empty() {
+            return Err(Error::config("a chat request needs at least one message"));
+        }
+        if let Sampling::Temperature {
+            temperature, top_p, ..
+        } = request.sampling
+        {
+            if !(temperature.is_finite() && temperature > 0.0) {
+                return Err(Error::config(format!(
+                    "temperature must be a positive number, got {temperature}"
+                )));
+            }
+            if !(top_p > 0.0 && top_p <= 1.0) {
+                return Err(Error::config(format!(
+                    "top_p must be in (0, 1], got {top_p}"
+                )));
+            }
+        }
+        if request.stop.iter().any(String::is_empty) {
+            return Err(Error::config("stop strings must not be empty"));
+        }
+        Ok(())
+    }
+
+    /// Runs one request on the calling thread (it blocks for the whole generation). [`Vlm::chat`] is this
+    /// on a blocking thread.
+    pub fn generate(&self, request: &ChatRequest) -> Result<ChatReply> {
+        self.check(request)?;
+        let vocabulary = self.model.vocabulary();
+        let guide = match &request.constraint {
+            Some(constraint) => Some(Guide::new(decoding::compile(
+                constraint,
+                vocabulary,
+                &self.compile_options,
+            )?)),
+            None => None,
+        };
+        let session = self.model.start(&request.messages)?;
+        Generation::new(vocabulary, request, guide).run(session)
+    }
+}
+
+#[async_trait]
+impl<M: TokenModel> Vlm for LocalVlm<M> {
+    fn name(&self) -> String {
+        self.name.clone().unwrap_or_else(|| self.model.name())
+    }
+
+    /// The model's capabilities, plus JSON-Schema and regex constraints (enforced by the loop here).
+    fn capabilities(&self) -> Capabilities {
+        self.model
+            .capabilities()
+            .with_json_schema(true)
+            .with_regex(true)
+            .with_server_side_constraints(false)
+    }
+
+    async fn chat(&self, request: ChatRequest) -> Result<ChatReply> {
+        self.check(&request)?;
+        match tokio::runtime::Handle::try_current() {
+            Ok(handle) => {
+                let this = self.clone();
+                handle
+                    .spawn_blocking(move || this.generate(&request))
+                    .await
+                    .map_err(|e| Error::Model {
+                        backend: BACKEND,
+                        message: "the generation thread failed".into(),
+                        source: Some(Box::new(e)),
+                    })?
+            }
+            Err(_) => self.generate(&request),
+        }
+    }
+}
+
+/// The state of one generation.
+struct Generation<'a> {
+    vocabulary: &'a Vocabulary,
+    request: &'a ChatRequest,
+    guide: Option<Guide>,
+    sampler: Sampler,
+    /// The current step's logits, reused.
+    logits: Vec<f32>,
+    /// Token ids scratch for top-k selection, reused.
+    order: Vec<u32>,
+    text: Vec<u8>,
+    generated: usize,
+    logprobs: Option<Vec<StepLogprobs>>,
+}
+
+impl<'a> Generation<'a> {
+    fn new(vocabulary: &'a Vocabulary, request: &'a ChatRequest, guide: Option<Guide>) -> Self {
+        Generation {
+            vocabulary,
+            request,
+            guide,
+            sampler: Sampler::new(request.sampling),
+            logits: Vec::with_capacity(vocabulary.len()),
+            order: Vec::new(),
+            text: Vec::new(),
+            generated: 0,
+            logprobs: request.top_logprobs.map(|_| Vec::new()),
+        }
+    }
+
+    fn run(mut self, mut session: impl TokenSession) -> Result<ChatReply> {
+        let finish = loop {
+            if self.guide.as_ref().is_some_and(Guide::is_finished) {
+                break FinishReason::Stop;
+            }
+            if self.generated >= self.request.max_tokens {
+                if let Some(guide) = &self.guide
+                    && !guide.is_accepting()
+                {
+                    return Err(Error::Truncated {
+                        max_tokens: self.request.max_tokens,
+                        partial: String::from_utf8_lossy(&self.text).into_owned(),
+                    });
+                }
+                break FinishReason::Length;
+            }
+            {
+                let logits = session.logits()?;
+                let vocab_len = self.vocabulary.len();
+                if logits.len() < vocab_len {
+                    return Err(Error::model(
+                        BACKEND,
+                        format!(
+                            "the model gave {} logits for a vocabulary of {vocab_len}",
+                            logits.len()
+                        ),
+                    ));
+                }
+                self.logits.clear();
+                self.logits.extend_from_slice(&logits[..vocab_len]);
+            }
+            let step = self.request.top_logprobs.map(|k| self.top_logprobs(k));
+            if let Some(guide) = &self.guide {
+                decoding::apply_mask(&mut self.logits, guide.mask());
+            }
+            let token = self.sampler.sample(&self.logits).ok_or_else(|| {
+                Error::model(
+                    BACKEND,
+                    "no allowed token has a finite logit (the model's scores are all -inf or NaN)",
+                )
+            })?;
+            if let Some(guide) = &mut self.guide {
+                guide.advance(token)?;
+            }
+            if self.vocabulary.is_eos(token) {
+                break FinishReason::Stop;
+            }
+            session.accept(token)?;
+            self.generated += 1;
+            if let Some((top, log_z)) = step {
+                // The chosen token is allowed, so the mask left its raw logit in place.
+                let chosen = self.token_logprob(token, self.logits[token as usize] - log_z);
+                if let Some(steps) = &mut self.logprobs {
+                    steps.push(StepLogprobs { chosen, top });
+                }
+            }
+            let before = self.text.len();
+            if let Some(bytes) = self.vocabulary.token_bytes(token) {
+                let bytes = match bytes.split_first() {
+                    Some((b' ', rest)) if before == 0 && self.vocabulary.strips_leading_space() => {
+                        rest
+                    }
+                    _ => bytes,
+                };
+                self.text.extend_from_slice(bytes);
+            }
+            if self.text.len() > before && self.cut_at_stop_string(before) {
+                break FinishReason::StopString;
+            }
+        };
+        let text = match String::from_utf8(self.text) {
+            Ok(text) => text,
+            Err(e) => String::from_utf8_lossy(e.as_bytes()).into_owned(),
+        };
+        let mut reply = ChatReply::new(text, finish);
+        reply.generated_tokens = self.generated;
+        reply.logprobs = self.logprobs;
+        Ok(reply)
+    }
+
+    /// The `k` most likely tokens under the log-softmax of the current (unmasked) logits, most likely
+    /// first (ties by lowest id), and the log normaliser.
+    fn top_logprobs(&mut self, k: usize) -> (Vec<TokenLogprob>, f32) {
+        let log_z = log_sum_exp(&self.logits);
+        let logits = &self.logits;
+        self.order.clear();
+        self.order
+            .extend((0..logits.len() as u32).filter(|&id| !logits[id as usize].is_nan()));
+        let by_score = |a: &u32, b: &u32| {
+            logits[*b as usize]
+                .total_cmp(&logits[*a as usize])
+                .then(a.cmp(b))
+        };
+        let k = k.min(self.order.len());
+        if k == 0 {
+            return (Vec::new(), log_z);
+        }
+        if k < self.order.len() {
+            self.order.select_nth_unstable_by(k - 1, by_score);
+            self.order.truncate(k);
+        }
+        self.order.sort_unstable_by(by_score);
+        let top = self
+            .order
+            .iter()
+            .map(|&id| self.token_logprob(id, logits[id as usize] - log_z))
+            .collect();
+        (top, log_z)
+    }
+
+    fn token_logprob(&self, id: u32, logprob: f32) -> TokenLogprob {
+        TokenLogprob {
+            token: String::from_utf8_lossy(self.vocabulary.token_bytes(id).unwrap_or_default())
+                .into_owned(),
+            logprob,
+        }
+    }
+
+    /// Looks for a stop string that ends in the bytes added since `before`; cuts the text there.
+    fn cut_at_stop_string(&mut self, before: usize) -> bool {
+        let mut cut: Option<usize> = None;
+        for stop in &self.request.stop {
+            let stop = stop.as_bytes();
+            let from = before.saturating_sub(stop.len() - 1);
+            if let Some(at) = find(&self.text[from..], stop) {
+                let at = from + at;
+                cut = Some(cut.map_or(at, |c| c.min(at)));
+            }
+        }
+        match cut {
+            Some(at) => {
+                self.text.truncate(at);
+                true
+            }
+            None => false,
+        }
+    }
+}
+
+fn find(haystack: &[u8], needle: &[u8]) -> Option<usize> {
+    haystack.windows(needle.len()).position(|w| w == needle)
+}
+
+/// `log Σ exp(x)` over the finite entries (`-inf` when there are none).
+fn log_sum_exp(xs: &[f32]) -> f32 {
+    let max = xs
+        .iter()
+        .copied()
+        .filter(|x| x.is_finite())
+        .fold(f32::NEG_INFINITY, f32::max);
+    if max == f32::NEG_INFINITY {
+        return max;
+    }
+    let sum: f64 = xs
+        .iter()
+        .filter(|x| x.is_finite())
+        .map(|&x| f64::from(x - max).exp())
+        .sum();
+    max + sum.ln() as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::Message;
+    use crate::outputs::{SchemaOutput, TaskObjects};
+    use crate::scene::Observation;
+
+    /// A byte-level model that wants to say `reply`: the next byte of `reply` scores 10; once `reply` is
+    /// said, or the text has left it, EOS scores 10 and `"`, `]`, `}` score 1 (so a constrained reply
+    /// closes quickly); everything else 0. Extra logits past the vocabulary mimic a padded output layer.
+    #[derive(Debug)]
+    struct Parrot {
+        vocabulary: Arc<Vocabulary>,
+        reply: Arc<[u8]>,
+        capabilities: Capabilities,
+        logits_len: usize,
+    }
+
+    impl Parrot {
+        fn new(reply: &str) -> Self {
+            let vocabulary = Arc::new(Vocabulary::byte_level());
+            Parrot {
+                logits_len: vocabulary.len() + 3,
+                vocabulary,
+                reply: reply.as_bytes().into(),
+                capabilities: Capabilities::default()
+                    .with_images(true)
+                    .with_logprobs(true)
+                    .with_deterministic(true),
+            }
+        }
+    }
+
+    struct ParrotSession {
+        reply: Arc<[u8]>,
+        vocab_len: usize,
+        said: Vec<u8>,
+        logits: Vec<f32>,
+    }
+
+    impl TokenModel for Parrot {
+        type Session = ParrotSession;
+        fn name(&self) -> String {
+            "parrot".into()
+        }
+        fn capabilities(&self) -> Capabilities {
+            self.capabilities
+        }
+        fn vocabulary(&self) -> &Arc<Vocabulary> {
+            &self.vocabulary
+        }
+        fn start(&self, _messages: &[Message]) -> Result<ParrotSession> {
+            Ok(ParrotSession {
+                reply: Arc::clone(&self.reply),
+                vocab_len: self.vocabulary.len(),
+                said: Vec::new(),
+                logits: vec![0.0; self.logits_len],
+            })
+        }
+    }
+
+    impl TokenSession for ParrotSession {
+        fn logits(&mut self) -> Result<&[f32]> {
+            let reply = &self.reply;
+            self.logits.fill(0.0);
+            // Padding past the vocabulary would win if it were not ignored.
+            for l in self.logits.iter_mut().skip(self.vocab_len) {
+                *l = 100.0;
+            }
+            if self.said.len() < reply.len() && reply.starts_with(&self.said) {
+                self.logits[usize::from(reply[self.said.len()])] = 10.0;
+            } else {
+                self.logits[256] = 10.0;
+                for b in [b'"', b']', b'}'] {
+                    self.logits[usize::from(b)] = 1.0;
+                }
+            }
+            Ok(&self.logits)
+        }
+        fn accept(&mut self, token: u32) -> Result<()> {
+            let byte = u8::try_from(token).map_err(|_| Error::model("parrot", "EOS accepted"))?;
+            self.said.push(byte);
+            Ok(())
+        }
+    }
+
+    fn vlm(reply: &str) -> LocalVlm<Parrot> {
+        LocalVlm::new(Arc::new(Parrot::new(reply)))
+    }
+
+    fn request() -> ChatRequest {
+        ChatRequest::new(vec![Message::user("hi")])
+    }
+
+    #[tokio::test]
+    async fn unconstrained_reply_is_what_the_model_prefers() {
+        let reply = vlm("héllo").chat(request()).await.unwrap();
+        assert_eq!(reply.text, "héllo");
+        assert_eq!(reply.finish, FinishReason::Stop);
+        assert_eq!(reply.generated_tokens, "héllo".len());
+        assert_eq!(reply.logprobs, None);
+    }
+
+    #[tokio::test]
+    async fn a_schema_breaking_intent_still_comes_out_valid() {
+        let request = request().with_constraint(TaskObjects::constraint());
+        let reply = vlm("I think it is the banana").chat(request).await.unwrap();
+        assert_eq!(reply.finish, FinishReason::Stop);
+        // The intended text cannot be followed; the reply is still of the schema.
+        assert_eq!(
+            TaskObjects::from_model_text(&reply.text).unwrap(),
+            TaskObjects::new([""])
+        );
+    }
+
+    #[tokio::test]
+    async fn a_valid_intent_passes_the_constraint_unchanged() {
+        let intended = r#"{"task_objects":["red block","bowl"]}"#;
+        let request = request().with_constraint(TaskObjects::constraint());
+        let reply = vlm(intended).chat(request).await.unwrap();
+        assert_eq!(reply.text, intended);
+        assert_eq!(
+            TaskObjects::from_model_text(&reply.text).unwrap(),
+            TaskObjects::new(["red block", "bowl"])
+        );
+    }
+
+    #[tokio::test]
+    async fn regex_constraint_and_point_syntax() {
+        let intended = r#"<point x="61.5" y="40.6" alt="cup">cup</point>"#;
+        let request = request().with_constraint(crate::pointing::point_constraint());
+        let reply = vlm(intended).chat(request).await.unwrap();
+        assert_eq!(reply.text, intended);
+        let request = ChatRequest::new(vec![Message::user("x")])
+            .with_constraint(crate::pointing::point_constraint());
+        let reply = vlm("nothing here").chat(request).await.unwrap();
+        crate::pointing::parse_points(&reply.text).unwrap();
+    }
+
+    #[tokio::test]
+    async fn token_limit() {
+        let reply = vlm("abcdef")
+            .chat(request().with_max_tokens(3))
+            .await
+            .unwrap();
+        assert_eq!(reply.text, "abc");
+        assert_eq!(reply.finish, FinishReason::Length);
+        let err = vlm(r#"{"task_objects":["a"]}"#)
+            .chat(
+                request()
+                    .with_constraint(TaskObjects::constraint())
+                    .with_max_tokens(5),
+            )
+            .await
+            .unwrap_err();
+        match err {
+            Error::Truncated {
+                max_tokens,
+                partial,
+            } => {
+                assert_eq!(max_tokens, 5);
+                assert_eq!(partial, "{\"tas");
+            }
+            other => panic!("{other}"),
+        }
+    }
+
+    #[tokio::test]
+    async fn complete_constrained_text_at_the_limit_is_not_truncated() {
+        // `[0-9]+` is complete after one digit but could go on.
+        let request = request()
+            .with_constraint(Constraint::Regex("[0-9]+".into()))
+            .with_max_tokens(2);
+        let reply = vlm("12345").chat(request).await.unwrap();
+        assert_eq!(reply.text, "12");
+        assert_eq!(reply.finish, FinishReason::Length);
+    }
+
+    #[tokio::test]
+    async fn stop_strings_end_the_reply_and_are_left_out() {
+        let reply = vlm("one. two. three.")
+            .chat(request().with_stop([". t", "zzz"]))
+            .await
+            .unwrap();
+        assert_eq!(reply.text, "one");
+        assert_eq!(reply.finish, FinishReason::StopString);
+        assert_eq!(reply.generated_tokens, 6);
+    }
+
+    #[tokio::test]
+    async fn top_logprobs_are_of_the_raw_distribution() {
+        let reply = vlm("ab")
+            .chat(request().with_top_logprobs(3))
+            .await
+            .unwrap();
+        let steps = reply.logprobs.unwrap();
+        assert_eq!(steps.len(), 2);
+        assert_eq!(steps[0].chosen.token, "a");
+        assert_eq!(steps[0].top.len(), 3);
+        assert_eq!(steps[0].top[0].token, "a");
+        assert_eq!(steps[0].chosen.logprob, steps[0].top[0].logprob);
+        // The other two are tied at 0 and ordered by id (byte 0, byte 1).
+        assert_eq!(steps[0].top[1].token, "\0");
+        assert_eq!(steps[0].top[2].token, "\u{1}");
+        // p(a) = e^10 / (e^10 + e^0 · 256) under the 257-entry vocabulary.
+        let expected = 10.0 - (10f64.exp() + 256.0).ln();
+        assert!((f64::from(steps[0].top[0].logprob) - expected).abs() < 1e-4);
+        let total: f32 = steps[1].top.iter().map(|t| t.logprob.exp()).sum();
+        assert!(total <= 1.0 + 1e-5);
+    }
+
+    #[tokio::test]
+    async fn seeded_sampling_is_reproducible() {
+        let sampled = |seed| {
+            request().with_sampling(Sampling::Temperature {
+                temperature: 5.0,
+                top_p: 1.0,
+                seed,
+            })
+        };
+        let a = vlm("abcdefgh")
+            .chat(sampled(1).with_max_tokens(8))
+            .await
+            .unwrap();
+        let b = vlm("abcdefgh")
+            .chat(sampled(1).with_max_tokens(8))
+            .await
+            .unwrap();
+        assert_eq!(a.text, b.text);
+        let mut differs = false;
+        for seed in 2..10 {
+            let c = vlm("abcdefgh")
+                .chat(sampled(seed).with_max_tokens(8))
+                .await
+                .unwrap();
+            differs |= c.text != a.text;
+        }
+        assert!(
+            differs,
+            "different seeds give different samples at temperature 5"
+        );
+    }
+
+    #[tokio::test]
+    async fn capabilities_are_checked_up_front() {
+        let image = Arc::new(Observation::new(image::RgbImage::new(2, 2)).unwrap());
+        let mut text_only = Parrot::new("x");
+        text_only.capabilities = Capabilities::default();
+        let vlm = LocalVlm::new(Arc::new(text_only));
+        let with_image = ChatRequest::new(vec![Message::user_with_image(image, "look")]);
+        assert!(matches!(
+            vlm.chat(with_image).await.unwrap_err(),
+            Error::Unsupported { .. }
+        ));
+        assert!(matches!(
+            vlm.chat(request().with_top_logprobs(1)).await.unwrap_err(),
+            Error::Unsupported { .. }
+        ));
+        let caps = vlm.capabilities();
+        assert!(caps.json_schema && caps.regex && !caps.images && !caps.server_side_constraints);
+    }
+
+    #[tokio::test]
+    async fn bad_settings_are_config_errors() {
+        let v = vlm("x");
+        for bad in [
+            request().with_sampling(Sampling::Temperature {
+                temperature: 0.0,
+                top_p: 1.0,
+                seed: 0,
+            }),
+            request().with_sampling(Sampling::Temperature {
+                temperature: 1.0,
+                top_p: 0.0,
+                seed: 0,
+            }),
+            request().with_stop([""]),
+            ChatRequest::new(Vec::new()),
+        ] {
+            assert!(matches!(
+                v.chat(bad).await.unwrap_err(),
+                Error::Config { .. }
+            ));
+        }
+    }
+
+    #[test]
+    fn a_short_logit_vector_is_a_model_error() {
+        let mut parrot = Parrot::new("x");
+        parrot.logits_len = 10;
+        let err = LocalVlm::new(Arc::new(parrot))
+            .generate(&request())
+            .unwrap_err();
+        assert!(matches!(err, Error::Model { .. }), "{err}");
+    }
+
+    #[test]
+    fn runs_without_a_tokio_runtime() {
+        let v = vlm("ok");
+        let reply = v.generate(&request()).unwrap();
+        assert_eq!(reply.text, "ok");
+        assert_eq!(v.name(), "parrot");
+        assert_eq!(v.with_name("renamed").name(), "renamed");
+    }
+
+    #[test]
+    fn log_sum_exp_ignores_masked_entries() {
+        assert_eq!(log_sum_exp(&[f32::NEG_INFINITY; 3]), f32::NEG_INFINITY);
+        let v = log_sum_exp(&[0.0, 0.0, f32::NEG_INFINITY, f32::NAN]);
+        assert!((v - 2f32.ln()).abs() < 1e-6);
+    }
+}
