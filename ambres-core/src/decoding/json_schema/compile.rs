@@ -1,0 +1,346 @@
+//! The compiler: normalised schemas to regexes, type by type.
+
+use std::collections::HashSet;
+use std::rc::Rc;
+
+use regex_automata::meta::Regex;
+use serde_json::Value;
+
+use super::keywords::unsupported;
+use super::literal;
+use super::normalize::{Norm, SRef, TypeSet};
+use super::resolve::Document;
+use super::strings::{self, CHAR};
+use super::{SchemaOptions, formats, numbers, pattern};
+use crate::decoding::Whitespace;
+use crate::{Error, Result};
+
+/// One compilation: the document, the options and the running limits.
+pub(super) struct Compiler<'a> {
+    pub options: SchemaOptions,
+    pub doc: Document<'a>,
+    /// Whitespace allowed between tokens.
+    pub ws: String,
+    /// Some `$ref` was cut off at `max_recursion_depth`.
+    pub pruned: bool,
+    nodes: usize,
+    any_values: Vec<Option<String>>,
+}
+
+/// An alternation being built, deduplicated, with the size limit checked as it grows.
+pub(super) struct Alternation {
+    parts: Vec<String>,
+    seen: HashSet<String>,
+    bytes: usize,
+    limit: usize,
+}
+
+impl Alternation {
+    pub fn new(limit: usize) -> Self {
+        Alternation {
+            parts: Vec::new(),
+            seen: HashSet::new(),
+            bytes: 0,
+            limit,
+        }
+    }
+
+    pub fn push(&mut self, part: String) -> Result<()> {
+        if self.seen.contains(&part) {
+            return Ok(());
+        }
+        self.bytes += part.len() + 1;
+        if self.bytes > self.limit {
+            return Err(size_error(self.bytes, self.limit));
+        }
+        self.seen.insert(part.clone());
+        self.parts.push(part);
+        Ok(())
+    }
+
+    pub fn finish(mut self) -> Option<String> {
+        match self.parts.len() {
+            0 => None,
+            1 => self.parts.pop(),
+            _ => Some(format!("(?:{})", self.parts.join("|"))),
+        }
+    }
+}
+
+fn size_error(bytes: usize, limit: usize) -> Error {
+    Error::LimitExceeded {
+        limit: "max_regex_bytes",
+        detail: format!("the regex grows past {bytes} bytes; the limit is {limit}"),
+    }
+}
+
+impl<'a> Compiler<'a> {
+    pub fn new(schema: &'a Value, options: &SchemaOptions) -> Result<Self> {
+        let ws = match options.whitespace {
+            Whitespace::Bounded { max } if max > 0 => format!("[ \\t\\n\\r]{{0,{max}}}"),
+            _ => String::new(),
+        };
+        Ok(Compiler {
+            options: options.clone(),
+            doc: Document::new(schema),
+            ws,
+            pruned: false,
+            nodes: 0,
+            any_values: Vec::new(),
+        })
+    }
+
+    /// Counts one unit of work against `max_schema_nodes`.
+    pub fn tick(&mut self) -> Result<()> {
+        self.nodes += 1;
+        if self.nodes > self.options.max_schema_nodes {
+            return Err(Error::LimitExceeded {
+                limit: "max_schema_nodes",
+                detail: format!(
+                    "compiling needs more than {} subschema expansions",
+                    self.options.max_schema_nodes
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Fails with `max_regex_bytes` when `s` is too long.
+    pub fn sized(&self, s: String) -> Result<String> {
+        if s.len() > self.options.max_regex_bytes {
+            return Err(size_error(s.len(), self.options.max_regex_bytes));
+        }
+        Ok(s)
+    }
+
+    pub fn alternation(&self) -> Alternation {
+        Alternation::new(self.options.max_regex_bytes)
+    }
+
+    pub fn compile_root(mut self) -> Result<String> {
+        let root = self.doc.root();
+        let sref = SRef {
+            value: root.value,
+            pointer: String::new(),
+            resource: root,
+            chain: Rc::new(Vec::new()),
+            level_start: 0,
+        };
+        match self.compile_conj(&[sref])? {
+            Some(re) => self.sized(re),
+            None if self.pruned => Err(Error::LimitExceeded {
+                limit: "max_recursion_depth",
+                detail: format!(
+                    "no value fits within {} levels of `$ref` recursion",
+                    self.options.max_recursion_depth
+                ),
+            }),
+            None => Err(Error::InvalidSchema {
+                pointer: String::new(),
+                reason: "no JSON value satisfies this schema".to_string(),
+            }),
+        }
+    }
+
+    /// Any JSON value nesting at most `depth` containers.
+    pub fn any_value(&mut self, depth: usize) -> String {
+        if let Some(Some(done)) = self.any_values.get(depth) {
+            return done.clone();
+        }
+        let scalars = format!("(?:null|true|false|{}|\"{CHAR}*\")", numbers::NUMBER);
+        let out = if depth == 0 {
+            scalars
+        } else {
+            let inner = self.any_value(depth - 1);
+            let ws = &self.ws;
+            let sep = format!("{ws},{ws}");
+            let member = format!("\"{CHAR}*\"{ws}:{ws}{inner}");
+            format!(
+                r"(?:{scalars}|\[{ws}(?:{inner}(?:{sep}{inner})*)?{ws}\]|\{{{ws}(?:{member}(?:{sep}{member})*)?{ws}\}})"
+            )
+        };
+        if self.any_values.len() <= depth {
+            self.any_values.resize(depth + 1, None);
+        }
+        self.any_values[depth] = Some(out.clone());
+        out
+    }
+
+    /// The regex of values satisfying every schema of `conj` (empty: any value); `None` when none does.
+    pub fn compile_conj(&mut self, conj: &[SRef<'a>]) -> Result<Option<String>> {
+        if conj.is_empty() {
+            return Ok(Some(self.any_value(self.options.any_value_depth)));
+        }
+        let norm = self.normalize_conj(conj)?;
+        self.compile_norm(norm)
+    }
+
+    fn compile_norm(&mut self, mut norm: Norm<'a>) -> Result<Option<String>> {
+        self.tick()?;
+        if let Some(group) = norm.any_of.pop() {
+            let mut alts = self.alternation();
+            for branch in &group {
+                let b = self.normalize(branch)?;
+                if let Some(re) = self.compile_norm(norm.clone().merge(b))? {
+                    alts.push(re)?;
+                }
+            }
+            return Ok(alts.finish());
+        }
+        let forbid = self.options.forbid_unlisted_properties;
+        if norm.is_unconstrained(forbid) {
+            return Ok(Some(self.any_value(self.options.any_value_depth)));
+        }
+        let types = norm.effective_types();
+        if let Some(values) = norm.values.clone() {
+            return self.compile_values(&norm, types, &values);
+        }
+        let mut alts = self.alternation();
+        for t in [
+            TypeSet::OBJECT,
+            TypeSet::ARRAY,
+            TypeSet::STRING,
+            TypeSet::NUMBER,
+            TypeSet::BOOLEAN,
+            TypeSet::NULL,
+        ] {
+            if types.intersects(t)
+                && let Some(re) = self.compile_type(&norm, types, t)?
+            {
+                alts.push(re)?;
+            }
+        }
+        Ok(alts.finish())
+    }
+
+    /// Values of one type `t` (for numbers: `integer` alone when `types` has no fractions).
+    fn compile_type(
+        &mut self,
+        norm: &Norm<'a>,
+        types: TypeSet,
+        t: TypeSet,
+    ) -> Result<Option<String>> {
+        Ok(match t {
+            TypeSet::NULL => Some("null".to_string()),
+            TypeSet::BOOLEAN => Some("(?:true|false)".to_string()),
+            TypeSet::NUMBER if types.intersects(TypeSet::FRACTION) => {
+                numbers::number(&norm.lower, &norm.upper)?
+            }
+            TypeSet::NUMBER => numbers::integer(&norm.lower, &norm.upper)?,
+            TypeSet::STRING => self.compile_string(norm)?,
+            TypeSet::ARRAY => self.compile_array(norm)?,
+            _ => self.compile_object(norm)?,
+        })
+    }
+
+    /// `enum`/`const`: the listed values that pass the other keywords.
+    fn compile_values(
+        &mut self,
+        norm: &Norm<'a>,
+        types: TypeSet,
+        values: &[&'a Value],
+    ) -> Result<Option<String>> {
+        let forbid = self.options.forbid_unlisted_properties;
+        let mut checkers: Vec<(TypeSet, Option<Regex>)> = Vec::new();
+        let mut alts = self.alternation();
+        let mut done: Vec<&Value> = Vec::new();
+        for &value in values {
+            self.tick()?;
+            if done.iter().any(|d| literal::json_eq(d, value)) {
+                continue;
+            }
+            done.push(value);
+            let own = TypeSet::of(value);
+            let t = if own.intersects(TypeSet::NUMBER) {
+                TypeSet::NUMBER
+            } else {
+                own
+            };
+            let allowed = if own == TypeSet::INTEGER {
+                types.intersects(TypeSet::NUMBER)
+            } else {
+                types.intersects(own)
+            };
+            if !allowed {
+                continue;
+            }
+            if norm.constrains(t, forbid) {
+                let position = match checkers.iter().position(|(c, _)| *c == t) {
+                    Some(p) => p,
+                    None => {
+                        let checker = match self.compile_type(norm, types, t)? {
+                            Some(re) => Some(Regex::new(&format!("^(?:{re})$")).map_err(|e| {
+                                Error::InvalidRegex {
+                                    reason: e.to_string(),
+                                }
+                            })?),
+                            None => None,
+                        };
+                        checkers.push((t, checker));
+                        checkers.len() - 1
+                    }
+                };
+                let passes = checkers[position]
+                    .1
+                    .as_ref()
+                    .is_some_and(|re| re.is_match(&literal::compact(value)));
+                if !passes {
+                    continue;
+                }
+            }
+            alts.push(literal::regex(value, &self.ws))?;
+        }
+        Ok(alts.finish())
+    }
+
+    fn compile_string(&mut self, norm: &Norm<'a>) -> Result<Option<String>> {
+        let (min, max) = (norm.min_length, norm.max_length);
+        let mut formats: Vec<&(&str, String)> = Vec::new();
+        for f in &norm.formats {
+            if !formats.iter().any(|g| g.0 == f.0) {
+                formats.push(f);
+            }
+        }
+        let mut patterns: Vec<&(&str, String)> = Vec::new();
+        for p in &norm.patterns {
+            if !patterns.iter().any(|q| q.0 == p.0) {
+                patterns.push(p);
+            }
+        }
+        if formats.len() > 1 {
+            return Err(unsupported("format", &formats[1].1));
+        }
+        if patterns.len() > 1 {
+            return Err(unsupported("pattern", &patterns[1].1));
+        }
+        // Length limits a format or an anchored pattern already implies are redundant; others cannot be
+        // intersected with it.
+        let check_lengths = |lo: u64, hi: Option<u64>, pointer: &str| -> Result<()> {
+            if lo < min {
+                return Err(unsupported("minLength", pointer));
+            }
+            if let Some(max) = max
+                && hi.is_none_or(|h| h > max)
+            {
+                return Err(unsupported("maxLength", pointer));
+            }
+            Ok(())
+        };
+        if let Some((name, pointer)) = formats.first() {
+            let Some(format) = formats::format(name) else {
+                return Err(unsupported("format", pointer));
+            };
+            if let Some((_, p)) = patterns.first() {
+                return Err(unsupported("pattern", p));
+            }
+            check_lengths(format.min_len, Some(format.max_len), pointer)?;
+            return Ok(Some(format!("\"{}\"", format.regex)));
+        }
+        if let Some((source, pointer)) = patterns.first() {
+            let translated = pattern::translate(source, pointer)?;
+            check_lengths(translated.min_len, translated.max_len, pointer)?;
+            return Ok(translated.content.map(|c| format!("\"{c}\"")));
+        }
+        Ok(strings::string(min, max))
+    }
+}

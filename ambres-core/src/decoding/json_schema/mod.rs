@@ -1,0 +1,216 @@
+//! JSON Schema → regular expression, the first stage of schema-guided decoding.
+//!
+//! [`schema_to_regex`] turns a JSON Schema (a draft 2020-12 subset) into a regex for `regex-automata`
+//! (`regex-syntax` syntax, Unicode mode) that must match a model's *whole* output; anchoring it is the
+//! index builder's job. Every text the regex matches is JSON that parses with `serde_json` and validates
+//! against the schema (*soundness*). The converse holds for the usual instances (written compactly, keys in
+//! `properties` order) but not for every one: the regex picks one layout of each value.
+//!
+//! # Supported keywords
+//!
+//! | keyword | what the regex does |
+//! |---|---|
+//! | `type` (string or list) | alternation of the types; `integer` is digits only, `number` the JSON number grammar |
+//! | `properties`, `required` | keys in `properties` order; optional ones may be absent; required keys missing from `properties` follow them |
+//! | `additionalProperties` | `false`: only listed keys; `true` or a schema: any number of extra keys *after* the listed ones, each a string without escapes that differs from every listed name |
+//! | `items`, `prefixItems`, `minItems`, `maxItems` | exact element counts |
+//! | `enum`, `const` | the values, written compactly (integral numbers as integers); values other keywords reject are dropped |
+//! | `$ref`, `$defs`, `definitions`, `$anchor`, `$id` | local references (JSON pointers, anchors, embedded resources by `$id`); recursion is expanded [`SchemaOptions::max_recursion_depth`] times |
+//! | `pattern` | ECMA-262 subset, unanchored as JSON Schema says (`^`/`$` only at the ends of top-level alternatives); no look-around, back-references, `\b`, `\p{…}` |
+//! | `minLength`, `maxLength` | counted in characters; an escape sequence is one character |
+//! | `format` | `date`, `time`, `date-time`, `uuid`, `email` (see below); any other format is refused |
+//! | `anyOf` | alternation (distributed over sibling keywords) |
+//! | `oneOf` | as `anyOf`, only when the branches are provably disjoint (types, constant values, or a required discriminator property with constant values); otherwise refused |
+//! | `allOf` | merged into one schema (properties, items, bounds, …), never concatenated |
+//! | `minimum`, `maximum`, `exclusiveMinimum`, `exclusiveMaximum` | exact for integers (bounded or half-bounded); for `number` only integral bounds (see below) |
+//!
+//! Annotations that do not change validity are ignored: `title`, `description`, `$schema`, `$comment`,
+//! `examples`, `default`, `deprecated`, `readOnly`, `writeOnly`, `contentMediaType`, `contentEncoding`,
+//! `contentSchema`, `$vocabulary`, `$dynamicAnchor`, and the no-op forms `uniqueItems: false`,
+//! `minProperties: 0`, `minContains`/`maxContains` (which act only with the refused `contains`), `then`/`else`
+//! without `if` and `if` without `then`/`else`, and `true`/`{}` values of `unevaluatedItems`,
+//! `unevaluatedProperties`, `propertyNames`, `patternProperties`, `dependentRequired`, `dependentSchemas`.
+//! Every other keyword — known ones that change validity (`uniqueItems`, `patternProperties`, `not`,
+//! `if`/`then`/`else`, `multipleOf`, `contains`, `minProperties`, `maxProperties`, `propertyNames`,
+//! `dependentRequired`, `dependentSchemas`, `unevaluated*`, `$dynamicRef`, remote `$ref`) and unknown ones —
+//! is refused with [`Error::UnsupportedSchemaKeyword`](crate::Error::UnsupportedSchemaKeyword), naming the
+//! keyword and the JSON pointer of the schema object holding it.
+//!
+//! # Approximations (all of them narrow the language, none widens it)
+//!
+//! - Numbers: the integer part has at most 16 digits (19 for `integer`) and exponents at most 292, so every
+//!   number fits an `f64` (`serde_json` refuses larger ones). Bounded `number`s have no exponent and at most 6
+//!   fraction digits, and need integral bounds (exclusive ones within ±10⁹) so that `f64` rounding cannot
+//!   move a value across a bound; other `number` bounds are refused.
+//! - Untyped values (`true`, `{}`, absent `items`) nest at most [`SchemaOptions::any_value_depth`] levels.
+//! - `date` is RFC 3339 `full-date` with real month lengths and leap years (years 0001–9999); `time` is
+//!   `HH:MM:SS[.fraction](Z|±HH:MM)` without leap seconds and in upper case; `date-time` joins them with `T`;
+//!   `uuid` is 8-4-4-4-12 hex digits; `email` is `local@domain` with a dot-atom local part of letters,
+//!   digits and `_+-` (at most 48 characters) and two to four dot-separated domain labels, the last one
+//!   alphabetic.
+//! - Extra object keys (`additionalProperties` true or a schema) use no escapes, so that they provably
+//!   differ from the listed names. Two extra keys may repeat each other; both values satisfy the schema.
+//! - Patterns match only unescaped characters (and the short escapes for characters that need one), the
+//!   rest of the string may use any escape.
+//! - `\d`, `\w`, `\s`, `.` in patterns match what both ECMA-262 and Unicode semantics agree on.
+//!
+//! # Cost
+//!
+//! Compilation is a walk of the schema that builds a string; its output is bounded by
+//! [`SchemaOptions::max_regex_bytes`] and its work by [`SchemaOptions::max_schema_nodes`].
+
+mod compile;
+mod containers;
+mod disjoint;
+mod formats;
+mod keywords;
+mod literal;
+mod normalize;
+mod numbers;
+mod pattern;
+mod resolve;
+mod strings;
+
+use super::Whitespace;
+use crate::{Error, Result};
+
+/// How [`schema_to_regex`] compiles a schema. Build it with [`Default`] and the `with_*` setters.
+#[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
+pub struct SchemaOptions {
+    /// Whitespace allowed between JSON tokens. Default: [`Whitespace::Compact`] (none).
+    pub whitespace: Whitespace,
+    /// How many times one `$ref` target may be expanded inside itself on one path (recursive schemas are
+    /// unrolled this deep; deeper branches are cut off). When the cut leaves the schema with no valid value
+    /// at all, compilation fails with [`Error::LimitExceeded`] `max_recursion_depth`. Default: 3.
+    pub max_recursion_depth: usize,
+    /// Nesting depth of arrays and objects where the schema allows any value (`true`, `{}`, an absent
+    /// `items` or `additionalProperties`): 0 allows only scalars there. Default: 2.
+    pub any_value_depth: usize,
+    /// The largest regex, in bytes, compilation may produce; beyond it fails with [`Error::LimitExceeded`]
+    /// `max_regex_bytes`. Default: 1 MiB.
+    pub max_regex_bytes: usize,
+    /// The most subschema expansions (each normalised subschema, `anyOf` combination or compiled value) one
+    /// compilation may do, to bound the time spent on adversarial schemas; beyond it fails with
+    /// [`Error::LimitExceeded`] `max_schema_nodes`. Default: 100 000.
+    pub max_schema_nodes: usize,
+    /// When true, an object schema without `additionalProperties` accepts only its listed properties (as
+    /// Outlines does), instead of also accepting extra ones as JSON Schema says. Sound either way; true keeps
+    /// models from inventing keys. Default: false.
+    pub forbid_unlisted_properties: bool,
+}
+
+impl Default for SchemaOptions {
+    fn default() -> Self {
+        SchemaOptions {
+            whitespace: Whitespace::Compact,
+            max_recursion_depth: 3,
+            any_value_depth: 2,
+            max_regex_bytes: 1 << 20,
+            max_schema_nodes: 100_000,
+            forbid_unlisted_properties: false,
+        }
+    }
+}
+
+impl SchemaOptions {
+    /// Sets [`SchemaOptions::whitespace`].
+    pub fn with_whitespace(mut self, whitespace: Whitespace) -> Self {
+        self.whitespace = whitespace;
+        self
+    }
+
+    /// Sets [`SchemaOptions::max_recursion_depth`].
+    pub fn with_max_recursion_depth(mut self, depth: usize) -> Self {
+        self.max_recursion_depth = depth;
+        self
+    }
+
+    /// Sets [`SchemaOptions::any_value_depth`].
+    pub fn with_any_value_depth(mut self, depth: usize) -> Self {
+        self.any_value_depth = depth;
+        self
+    }
+
+    /// Sets [`SchemaOptions::max_regex_bytes`].
+    pub fn with_max_regex_bytes(mut self, bytes: usize) -> Self {
+        self.max_regex_bytes = bytes;
+        self
+    }
+
+    /// Sets [`SchemaOptions::max_schema_nodes`].
+    pub fn with_max_schema_nodes(mut self, nodes: usize) -> Self {
+        self.max_schema_nodes = nodes;
+        self
+    }
+
+    /// Sets [`SchemaOptions::forbid_unlisted_properties`].
+    pub fn with_forbid_unlisted_properties(mut self, forbid: bool) -> Self {
+        self.forbid_unlisted_properties = forbid;
+        self
+    }
+}
+
+/// Compiles `schema` into a regex that matches exactly the JSON texts this crate lets a model produce for it
+/// (unanchored pattern, meant for a full match).
+///
+/// # Errors
+/// [`Error::UnsupportedSchemaKeyword`] for a keyword that changes validity and is not supported,
+/// [`Error::InvalidSchema`] for a malformed schema, an unresolvable `$ref` or a schema no value satisfies,
+/// [`Error::LimitExceeded`] when `max_recursion_depth`, `max_regex_bytes` or `max_schema_nodes` is hit.
+pub fn schema_to_regex(schema: &serde_json::Value, options: &SchemaOptions) -> Result<String> {
+    compile::Compiler::new(schema, options)?.compile_root()
+}
+
+/// Like [`schema_to_regex`], from the schema's JSON text.
+///
+/// # Errors
+/// As [`schema_to_regex`]; text that is not JSON is [`Error::InvalidSchema`] at pointer `""`.
+pub fn schema_str_to_regex(schema: &str, options: &SchemaOptions) -> Result<String> {
+    let value: serde_json::Value =
+        serde_json::from_str(schema).map_err(|e| Error::InvalidSchema {
+            pointer: String::new(),
+            reason: format!("not JSON: {e}"),
+        })?;
+    schema_to_regex(&value, options)
+}
+
+#[cfg(test)]
+pub(crate) mod test_util {
+    use super::*;
+    use regex_automata::meta::Regex;
+
+    /// Compiles `schema` with `options` and returns a full-match checker.
+    pub(crate) fn checker_with(
+        schema: serde_json::Value,
+        options: &SchemaOptions,
+    ) -> impl Fn(&str) -> bool + use<> {
+        let re = schema_to_regex(&schema, options).expect("schema compiles");
+        let full = Regex::new(&format!("^(?:{re})$")).expect("regex compiles");
+        move |text: &str| full.is_match(text)
+    }
+
+    /// Compiles `schema` with default options and returns a full-match checker.
+    pub(crate) fn checker(schema: serde_json::Value) -> impl Fn(&str) -> bool + use<> {
+        checker_with(schema, &SchemaOptions::default())
+    }
+
+    /// Asserts that each of `yes` matches and each of `no` does not.
+    pub(crate) fn assert_language(schema: serde_json::Value, yes: &[&str], no: &[&str]) {
+        let check = checker(schema.clone());
+        for text in yes {
+            assert!(check(text), "{schema} should accept {text}");
+        }
+        for text in no {
+            assert!(!check(text), "{schema} should reject {text}");
+        }
+    }
+
+    /// The error compiling `schema` with default options.
+    pub(crate) fn error_of(schema: serde_json::Value) -> Error {
+        schema_to_regex(&schema, &SchemaOptions::default()).expect_err("schema must be refused")
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,568 @@
+//! Normal form of a schema: every keyword of a schema object, its `$ref` targets and its `allOf` branches
+//! merged into one [`Norm`], with subschemas of properties, items and `anyOf` branches kept as references to
+//! be compiled later (so recursion is expanded lazily, one structural level at a time).
+
+use std::rc::Rc;
+
+use serde_json::{Number, Value};
+
+use super::compile::Compiler;
+use super::keywords::{
+    KeywordKind, classify, count, invalid, push_pointer, schema_array, unsupported,
+};
+use super::literal::json_eq;
+use super::resolve::Resource;
+use crate::Result;
+
+/// A set of JSON types; `integer` and non-integral numbers are separate members.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) struct TypeSet(u8);
+
+impl TypeSet {
+    pub const NULL: TypeSet = TypeSet(1);
+    pub const BOOLEAN: TypeSet = TypeSet(2);
+    pub const OBJECT: TypeSet = TypeSet(4);
+    pub const ARRAY: TypeSet = TypeSet(8);
+    pub const STRING: TypeSet = TypeSet(16);
+    pub const INTEGER: TypeSet = TypeSet(32);
+    /// Numbers with a non-zero fraction.
+    pub const FRACTION: TypeSet = TypeSet(64);
+    pub const NUMBER: TypeSet = TypeSet(32 | 64);
+    pub const ALL: TypeSet = TypeSet(127);
+    pub const EMPTY: TypeSet = TypeSet(0);
+
+    /// The type named `name` in a `type` keyword.
+    pub fn named(name: &str) -> Option<TypeSet> {
+        Some(match name {
+            "null" => Self::NULL,
+            "boolean" => Self::BOOLEAN,
+            "object" => Self::OBJECT,
+            "array" => Self::ARRAY,
+            "string" => Self::STRING,
+            "integer" => Self::INTEGER,
+            "number" => Self::NUMBER,
+            _ => return None,
+        })
+    }
+
+    /// The type of `value`.
+    pub fn of(value: &Value) -> TypeSet {
+        match value {
+            Value::Null => Self::NULL,
+            Value::Bool(_) => Self::BOOLEAN,
+            Value::Object(_) => Self::OBJECT,
+            Value::Array(_) => Self::ARRAY,
+            Value::String(_) => Self::STRING,
+            Value::Number(n) if super::literal::integral(n).is_some() => Self::INTEGER,
+            Value::Number(_) => Self::FRACTION,
+        }
+    }
+
+    pub fn and(self, other: TypeSet) -> TypeSet {
+        TypeSet(self.0 & other.0)
+    }
+
+    pub fn or(self, other: TypeSet) -> TypeSet {
+        TypeSet(self.0 | other.0)
+    }
+
+    pub fn intersects(self, other: TypeSet) -> bool {
+        self.0 & other.0 != 0
+    }
+
+    pub fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+}
+
+/// A subschema to normalise later, with the `$ref` targets expanded on the way to it.
+#[derive(Clone, Debug)]
+pub(super) struct SRef<'a> {
+    /// The schema.
+    pub value: &'a Value,
+    /// Its JSON pointer in the document.
+    pub pointer: String,
+    /// The resource its relative references resolve in.
+    pub resource: Rc<Resource<'a>>,
+    /// Pointers of the `$ref` targets expanded from the root to here.
+    pub chain: Rc<Vec<String>>,
+    /// Where in `chain` the current structural level starts: a target found again after this index is a
+    /// cycle that produces no JSON, before it a recursion.
+    pub level_start: usize,
+}
+
+impl<'a> SRef<'a> {
+    /// A subschema on the same structural level (`allOf`, `anyOf`, … branches).
+    pub fn same_level(&self, value: &'a Value, pointer: String) -> SRef<'a> {
+        SRef {
+            value,
+            pointer,
+            resource: Rc::clone(&self.resource),
+            chain: Rc::clone(&self.chain),
+            level_start: self.level_start,
+        }
+    }
+
+    /// A subschema one structural level down (a property value, an array element).
+    pub fn child(&self, value: &'a Value, pointer: String) -> SRef<'a> {
+        SRef {
+            value,
+            pointer,
+            resource: Rc::clone(&self.resource),
+            chain: Rc::clone(&self.chain),
+            level_start: self.chain.len(),
+        }
+    }
+}
+
+/// A numeric bound keyword.
+#[derive(Clone, Debug)]
+pub(super) struct Bound<'a> {
+    pub value: &'a Number,
+    pub exclusive: bool,
+    pub keyword: &'static str,
+    pub pointer: String,
+}
+
+/// A conjunction of subschemas (empty: anything).
+pub(super) type Conj<'a> = Vec<SRef<'a>>;
+
+/// One schema, all its applicators merged.
+#[derive(Clone, Debug)]
+pub(super) struct Norm<'a> {
+    pub types: TypeSet,
+    /// From `enum`/`const`: the only values allowed (still subject to the other keywords).
+    pub values: Option<Vec<&'a Value>>,
+    pub min_length: u64,
+    pub max_length: Option<u64>,
+    /// `(pattern, pointer of its schema)`.
+    pub patterns: Vec<(&'a str, String)>,
+    /// `(format, pointer of its schema)`.
+    pub formats: Vec<(&'a str, String)>,
+    pub lower: Vec<Bound<'a>>,
+    pub upper: Vec<Bound<'a>>,
+    pub prefix: Vec<Conj<'a>>,
+    /// `None`: no `items` keyword.
+    pub items: Option<Conj<'a>>,
+    pub min_items: u64,
+    pub max_items: Option<u64>,
+    pub props: Vec<(&'a str, Conj<'a>)>,
+    pub required: Vec<&'a str>,
+    /// `None`: no `additionalProperties` keyword.
+    pub additional: Option<Conj<'a>>,
+    /// Groups of `anyOf`/`oneOf` branches; one branch of each must hold.
+    pub any_of: Vec<Vec<SRef<'a>>>,
+    /// A `$ref` was cut off at the recursion limit.
+    pub pruned: bool,
+}
+
+impl<'a> Norm<'a> {
+    /// The schema `true`.
+    pub fn any() -> Self {
+        Norm {
+            types: TypeSet::ALL,
+            values: None,
+            min_length: 0,
+            max_length: None,
+            patterns: Vec::new(),
+            formats: Vec::new(),
+            lower: Vec::new(),
+            upper: Vec::new(),
+            prefix: Vec::new(),
+            items: None,
+            min_items: 0,
+            max_items: None,
+            props: Vec::new(),
+            required: Vec::new(),
+            additional: None,
+            any_of: Vec::new(),
+            pruned: false,
+        }
+    }
+
+    /// The schema `false`.
+    pub fn none() -> Self {
+        Norm {
+            types: TypeSet::EMPTY,
+            ..Norm::any()
+        }
+    }
+
+    /// The types a valid value can have, narrowed by `enum`/`const`.
+    pub fn effective_types(&self) -> TypeSet {
+        match &self.values {
+            None => self.types,
+            Some(values) => {
+                let mut of_values = TypeSet::EMPTY;
+                for v in values {
+                    let t = TypeSet::of(v);
+                    // An integral value is also a valid `number`.
+                    of_values = of_values.or(t);
+                }
+                let mut t = self.types.and(of_values);
+                if of_values.intersects(TypeSet::INTEGER)
+                    && self.types.intersects(TypeSet::FRACTION)
+                {
+                    t = t.or(TypeSet::INTEGER);
+                }
+                t
+            }
+        }
+    }
+
+    /// Whether keywords restrict values of type `t` (one member of [`TypeSet`]).
+    pub fn constrains(&self, t: TypeSet, forbid_unlisted: bool) -> bool {
+        if t == TypeSet::STRING {
+            self.min_length > 0
+                || self.max_length.is_some()
+                || !self.patterns.is_empty()
+                || !self.formats.is_empty()
+        } else if t.intersects(TypeSet::NUMBER) {
+            !self.lower.is_empty() || !self.upper.is_empty()
+        } else if t == TypeSet::ARRAY {
+            !self.prefix.is_empty()
+                || self.items.is_some()
+                || self.min_items > 0
+                || self.max_items.is_some()
+        } else if t == TypeSet::OBJECT {
+            !self.props.is_empty()
+                || !self.required.is_empty()
+                || self.additional.is_some()
+                || forbid_unlisted
+        } else {
+            false
+        }
+    }
+
+    /// No keyword restricts anything: any value.
+    pub fn is_unconstrained(&self, forbid_unlisted: bool) -> bool {
+        self.types == TypeSet::ALL
+            && self.values.is_none()
+            && self.any_of.is_empty()
+            && ![
+                TypeSet::STRING,
+                TypeSet::NUMBER,
+                TypeSet::ARRAY,
+                TypeSet::OBJECT,
+            ]
+            .iter()
+            .any(|&t| self.constrains(t, forbid_unlisted))
+    }
+
+    /// The conjunction a property `name` must satisfy here.
+    fn property(&self, name: &str) -> Conj<'a> {
+        match self.props.iter().find(|(n, _)| *n == name) {
+            Some((_, conj)) => conj.clone(),
+            None => self.additional.clone().unwrap_or_default(),
+        }
+    }
+
+    /// The conjunction element `index` must satisfy here.
+    fn element(&self, index: usize) -> Conj<'a> {
+        match self.prefix.get(index) {
+            Some(conj) => conj.clone(),
+            None => self.items.clone().unwrap_or_default(),
+        }
+    }
+
+    /// Both `self` and `other` (allOf).
+    pub fn merge(self, other: Norm<'a>) -> Norm<'a> {
+        let values = match (self.values.clone(), other.values.clone()) {
+            (None, v) | (v, None) => v,
+            (Some(a), Some(b)) => Some(
+                a.into_iter()
+                    .filter(|x| b.iter().any(|y| json_eq(x, y)))
+                    .collect(),
+            ),
+        };
+        let prefix_len = self.prefix.len().max(other.prefix.len());
+        let prefix = (0..prefix_len)
+            .map(|i| {
+                let mut conj = self.element(i);
+                conj.extend(other.element(i));
+                conj
+            })
+            .collect();
+        let items = match (&self.items, &other.items) {
+            (None, None) => None,
+            (a, b) => Some(a.iter().chain(b.iter()).flatten().cloned().collect()),
+        };
+        let mut props: Vec<(&'a str, Conj<'a>)> =
+            Vec::with_capacity(self.props.len() + other.props.len());
+        for (name, conj) in &self.props {
+            let mut conj = conj.clone();
+            conj.extend(other.property(name));
+            props.push((name, conj));
+        }
+        for (name, conj) in &other.props {
+            if !self.props.iter().any(|(n, _)| n == name) {
+                let mut merged = self.additional.clone().unwrap_or_default();
+                merged.extend(conj.iter().cloned());
+                props.push((name, merged));
+            }
+        }
+        let additional = match (&self.additional, &other.additional) {
+            (None, None) => None,
+            (a, b) => Some(a.iter().chain(b.iter()).flatten().cloned().collect()),
+        };
+        let mut required = self.required;
+        for name in other.required {
+            if !required.contains(&name) {
+                required.push(name);
+            }
+        }
+        let mut patterns = self.patterns;
+        patterns.extend(other.patterns);
+        let mut formats = self.formats;
+        formats.extend(other.formats);
+        let mut lower = self.lower;
+        lower.extend(other.lower);
+        let mut upper = self.upper;
+        upper.extend(other.upper);
+        let mut any_of = self.any_of;
+        any_of.extend(other.any_of);
+        Norm {
+            types: self.types.and(other.types),
+            values,
+            min_length: self.min_length.max(other.min_length),
+            max_length: min_option(self.max_length, other.max_length),
+            patterns,
+            formats,
+            lower,
+            upper,
+            prefix,
+            items,
+            min_items: self.min_items.max(other.min_items),
+            max_items: min_option(self.max_items, other.max_items),
+            props,
+            required,
+            additional,
+            any_of,
+            pruned: self.pruned || other.pruned,
+        }
+    }
+}
+
+fn min_option(a: Option<u64>, b: Option<u64>) -> Option<u64> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, None) => a,
+        (None, b) => b,
+    }
+}
+
+impl<'a> Compiler<'a> {
+    /// Normalises a conjunction (empty: `true`).
+    pub(super) fn normalize_conj(&mut self, conj: &[SRef<'a>]) -> Result<Norm<'a>> {
+        let mut norm = Norm::any();
+        for s in conj {
+            norm = norm.merge(self.normalize(s)?);
+        }
+        Ok(norm)
+    }
+
+    /// Normalises one schema: its keywords, `$ref` and `allOf` merged; `anyOf`/`oneOf` kept as groups.
+    pub(super) fn normalize(&mut self, s: &SRef<'a>) -> Result<Norm<'a>> {
+        self.tick()?;
+        let map = match s.value {
+            Value::Bool(true) => return Ok(Norm::any()),
+            Value::Bool(false) => return Ok(Norm::none()),
+            Value::Object(map) => map,
+            _ => {
+                return Err(invalid(
+                    &s.pointer,
+                    "a schema must be an object or a boolean",
+                ));
+            }
+        };
+        let mut s = s.clone();
+        if map.contains_key("$id") && s.pointer != s.resource.pointer {
+            s.resource = self.doc.resource_of(&s.pointer);
+        }
+        let at = |key: &str| push_pointer(&s.pointer, key);
+        // This object's own keywords go straight into `n` (its `additionalProperties` and `items` do not
+        // apply to its own `properties` and `prefixItems`); `enum`/`const`, `$ref` targets and `allOf`
+        // branches are merged in at the end.
+        let mut n = Norm::any();
+        let mut applied: Vec<Norm<'a>> = Vec::new();
+        for (key, value) in map {
+            match classify(map, key, value) {
+                KeywordKind::Ignored => continue,
+                KeywordKind::Unsupported => return Err(unsupported(key, &s.pointer)),
+                KeywordKind::Supported => {}
+            }
+            match key.as_str() {
+                "type" => n.types = n.types.and(parse_type(value, &at(key))?),
+                "enum" => {
+                    let values = value
+                        .as_array()
+                        .ok_or_else(|| invalid(at(key), "expected an array"))?;
+                    applied.push(Norm {
+                        values: Some(values.iter().collect()),
+                        ..Norm::any()
+                    });
+                }
+                "const" => applied.push(Norm {
+                    values: Some(vec![value]),
+                    ..Norm::any()
+                }),
+                "properties" => {
+                    let members = value
+                        .as_object()
+                        .ok_or_else(|| invalid(at(key), "expected an object"))?;
+                    for (name, sub) in members {
+                        n.props
+                            .push((name, vec![s.child(sub, push_pointer(&at(key), name))]));
+                    }
+                }
+                "required" => {
+                    let names = value
+                        .as_array()
+                        .ok_or_else(|| invalid(at(key), "expected an array"))?;
+                    for name in names {
+                        let name = name
+                            .as_str()
+                            .ok_or_else(|| invalid(at(key), "expected strings"))?;
+                        if n.required.contains(&name) {
+                            return Err(invalid(at(key), format!("`{name}` is listed twice")));
+                        }
+                        n.required.push(name);
+                    }
+                }
+                "additionalProperties" => n.additional = Some(vec![s.child(value, at(key))]),
+                "items" => {
+                    if value.is_array() {
+                        return Err(invalid(
+                            at(key),
+                            "`items` must be a schema (tuples use `prefixItems`)",
+                        ));
+                    }
+                    n.items = Some(vec![s.child(value, at(key))]);
+                }
+                "prefixItems" => {
+                    n.prefix = schema_array(value, &at(key))?
+                        .iter()
+                        .enumerate()
+                        .map(|(i, sub)| vec![s.child(sub, push_pointer(&at(key), &i.to_string()))])
+                        .collect();
+                }
+                "minItems" => n.min_items = n.min_items.max(count(value, &at(key))?),
+                "maxItems" => n.max_items = min_option(n.max_items, Some(count(value, &at(key))?)),
+                "minLength" => n.min_length = n.min_length.max(count(value, &at(key))?),
+                "maxLength" => {
+                    n.max_length = min_option(n.max_length, Some(count(value, &at(key))?))
+                }
+                "pattern" => {
+                    let p = value
+                        .as_str()
+                        .ok_or_else(|| invalid(at(key), "expected a string"))?;
+                    n.patterns.push((p, s.pointer.clone()));
+                }
+                "format" => {
+                    let f = value
+                        .as_str()
+                        .ok_or_else(|| invalid(at(key), "expected a string"))?;
+                    n.formats.push((f, s.pointer.clone()));
+                }
+                "minimum" | "maximum" | "exclusiveMinimum" | "exclusiveMaximum" => {
+                    let Value::Number(number) = value else {
+                        return Err(invalid(at(key), "expected a number"));
+                    };
+                    let keyword = match key.as_str() {
+                        "minimum" => "minimum",
+                        "maximum" => "maximum",
+                        "exclusiveMinimum" => "exclusiveMinimum",
+                        _ => "exclusiveMaximum",
+                    };
+                    let bound = Bound {
+                        value: number,
+                        exclusive: keyword.starts_with("exclusive"),
+                        keyword,
+                        pointer: s.pointer.clone(),
+                    };
+                    if keyword.ends_with("inimum") {
+                        n.lower.push(bound);
+                    } else {
+                        n.upper.push(bound);
+                    }
+                }
+                "$ref" => {
+                    let reference = value
+                        .as_str()
+                        .ok_or_else(|| invalid(at(key), "expected a string"))?;
+                    let target = self.doc.resolve(reference, &s.resource, &s.pointer)?;
+                    if s.chain[s.level_start..].contains(&target.pointer) {
+                        return Err(invalid(
+                            at(key),
+                            format!(
+                                "`{reference}` refers to itself without an object or array in between"
+                            ),
+                        ));
+                    }
+                    let expanded = s.chain.iter().filter(|p| **p == target.pointer).count();
+                    if expanded >= self.options.max_recursion_depth {
+                        self.pruned = true;
+                        applied.push(Norm {
+                            pruned: true,
+                            ..Norm::none()
+                        });
+                        continue;
+                    }
+                    let mut chain = Vec::clone(&s.chain);
+                    chain.push(target.pointer.clone());
+                    let sub = SRef {
+                        value: target.value,
+                        pointer: target.pointer,
+                        resource: target.resource,
+                        chain: Rc::new(chain),
+                        level_start: s.level_start,
+                    };
+                    applied.push(self.normalize(&sub)?);
+                }
+                "allOf" => {
+                    for (i, sub) in schema_array(value, &at(key))?.iter().enumerate() {
+                        applied.push(self.normalize(
+                            &s.same_level(sub, push_pointer(&at(key), &i.to_string())),
+                        )?);
+                    }
+                }
+                "anyOf" | "oneOf" => {
+                    let branches: Vec<SRef<'a>> = schema_array(value, &at(key))?
+                        .iter()
+                        .enumerate()
+                        .map(|(i, sub)| s.same_level(sub, push_pointer(&at(key), &i.to_string())))
+                        .collect();
+                    if key == "oneOf" {
+                        self.check_disjoint(&branches, &s.pointer)?;
+                    }
+                    n.any_of.push(branches);
+                }
+                // `classify` and this match list the same keywords; refuse rather than ignore if they drift.
+                other => return Err(unsupported(other, &s.pointer)),
+            }
+        }
+        for other in applied {
+            n = n.merge(other);
+        }
+        Ok(n)
+    }
+}
+
+/// The value of a `type` keyword.
+fn parse_type(value: &Value, pointer: &str) -> Result<TypeSet> {
+    let one = |v: &Value| {
+        v.as_str()
+            .and_then(TypeSet::named)
+            .ok_or_else(|| invalid(pointer, format!("unknown type {v}")))
+    };
+    match value {
+        Value::Array(names) => {
+            let mut set = TypeSet::EMPTY;
+            for name in names {
+                set = set.or(one(name)?);
+            }
+            Ok(set)
+        }
+        v => one(v),
+    }
+}
