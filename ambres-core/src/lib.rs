@@ -11,6 +11,8 @@
 pub mod dataset;
 pub mod decoding;
 pub mod error;
+pub mod eval;
+pub mod knowno;
 pub mod model;
 pub mod outputs;
 pub mod pointing;
