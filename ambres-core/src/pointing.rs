@@ -304,7 +304,7 @@ impl<'a> Parser<'a> {
                 y: self.coordinate(y, 100.0)?,
             });
         } else {
-            if numbered.is_empty() || numbered.len() % 2 != 0 {
+            if numbered.is_empty() || !numbered.len().is_multiple_of(2) {
                 return Err(self.fail("`<points>` needs pairs `x1`, `y1`, `x2`, `y2`, …"));
             }
             for i in 1..=numbered.len() / 2 {

@@ -1,6 +1,6 @@
 //! The four roles of the method (plus an optional segmenter), as small async traits.
 //!
-//! `Agent` composes them. Turns 1–3 share one growing conversation, kept in a
+//! [`Agent`](crate::agent::Agent) composes them. Turns 1–3 share one growing conversation, kept in a
 //! [`Dialogue`]; each role appends its user turn and the model's reply to it. The locator works on a fresh
 //! conversation per object.
 

@@ -9,7 +9,7 @@ use super::{
     Capabilities, ChatReply, ChatRequest, FinishReason, Sampling, StepLogprobs, TokenLogprob,
     TokenModel, TokenSession, Vlm,
 };
-use crate::decoding::{self, CompileOptions, Constraint, Guide, Sampler, Vocabulary};
+use crate::decoding::{self, CompileOptions, Guide, Sampler, Vocabulary};
 use crate::error::{Error, Result};
 
 const BACKEND: &str = "local";
@@ -444,6 +444,9 @@ mod tests {
         fn logits(&mut self) -> Result<&[f32]> {
             let reply = &self.reply;
             self.logits.fill(0.0);
+            if self.logits.len() < self.vocab_len {
+                return Ok(&self.logits);
+            }
             // Padding past the vocabulary would win if it were not ignored.
             for l in self.logits.iter_mut().skip(self.vocab_len) {
                 *l = 100.0;
@@ -550,7 +553,7 @@ mod tests {
     async fn complete_constrained_text_at_the_limit_is_not_truncated() {
         // `[0-9]+` is complete after one digit but could go on.
         let request = request()
-            .with_constraint(Constraint::Regex("[0-9]+".into()))
+            .with_constraint(crate::decoding::Constraint::Regex("[0-9]+".into()))
             .with_max_tokens(2);
         let reply = vlm("12345").chat(request).await.unwrap();
         assert_eq!(reply.text, "12");

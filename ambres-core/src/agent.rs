@@ -1,0 +1,762 @@
+//! [`Agent`]: the dialogue state machine over the four roles.
+//!
+//! [`Agent::assess`] runs turns 1 and 2 and returns an [`Episode`] whose [`Assessment`] is clear (the
+//! objects) or ambiguous (the objects, why, and the question). [`Episode::resolve`] feeds the user's answer
+//! (turn 3); while rounds remain (`max_questions`, default 1 as in the paper) it asks turn 2 again on the
+//! grown conversation and may come back with a follow-up question. [`Episode::locate`] points at each
+//! final object, with an optional mask from a [`Segmenter`] and a 3-D point when the observation has
+//! depth and intrinsics. [`Agent::run`] does the whole loop with a [`User`] and returns a serialisable
+//! [`Resolution`].
+
+use std::fmt;
+use std::sync::Arc;
+
+use serde::{Serialize, Serializer};
+
+use crate::error::{Error, Result};
+use crate::model::Vlm;
+use crate::outputs::{AmbiguityVerdict, TaskObjects};
+use crate::prompts::{self, IMAGE_MARKER};
+use crate::roles::{AmbiguityClassifier, Dialogue, Grounder, Locator, Resolver, Segmenter};
+use crate::scene::{Mask, Observation, Point, Point3};
+use crate::user::User;
+use crate::vlm_roles::VlmRoles;
+
+/// The paper's limit on clarifying questions per task.
+pub const DEFAULT_MAX_QUESTIONS: usize = 1;
+
+/// Composes a [`Grounder`], an [`AmbiguityClassifier`], a [`Resolver`], a [`Locator`] and optionally a
+/// [`Segmenter`]. Cheap to clone (shared roles).
+#[derive(Clone)]
+pub struct Agent {
+    grounder: Arc<dyn Grounder>,
+    classifier: Arc<dyn AmbiguityClassifier>,
+    resolver: Arc<dyn Resolver>,
+    locator: Arc<dyn Locator>,
+    segmenter: Option<Arc<dyn Segmenter>>,
+    max_questions: usize,
+}
+
+impl fmt::Debug for Agent {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Agent")
+            .field("grounder", &self.grounder)
+            .field("classifier", &self.classifier)
+            .field("resolver", &self.resolver)
+            .field("locator", &self.locator)
+            .field("segmenter", &self.segmenter)
+            .field("max_questions", &self.max_questions)
+            .finish()
+    }
+}
+
+/// Builds an [`Agent`]; [`AgentBuilder::build`] checks that every role is set.
+#[derive(Clone, Default)]
+pub struct AgentBuilder {
+    grounder: Option<Arc<dyn Grounder>>,
+    classifier: Option<Arc<dyn AmbiguityClassifier>>,
+    resolver: Option<Arc<dyn Resolver>>,
+    locator: Option<Arc<dyn Locator>>,
+    segmenter: Option<Arc<dyn Segmenter>>,
+    max_questions: Option<usize>,
+}
+
+impl fmt::Debug for AgentBuilder {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("AgentBuilder")
+            .field("grounder", &self.grounder.is_some())
+            .field("classifier", &self.classifier.is_some())
+            .field("resolver", &self.resolver.is_some())
+            .field("locator", &self.locator.is_some())
+            .field("segmenter", &self.segmenter.is_some())
+            .field("max_questions", &self.max_questions)
+            .finish()
+    }
+}
+
+impl AgentBuilder {
+    /// Sets the grounder (turn 1).
+    pub fn with_grounder(mut self, grounder: Arc<dyn Grounder>) -> Self {
+        self.grounder = Some(grounder);
+        self
+    }
+
+    /// Sets the ambiguity classifier (turn 2).
+    pub fn with_classifier(mut self, classifier: Arc<dyn AmbiguityClassifier>) -> Self {
+        self.classifier = Some(classifier);
+        self
+    }
+
+    /// Sets the resolver (turn 3).
+    pub fn with_resolver(mut self, resolver: Arc<dyn Resolver>) -> Self {
+        self.resolver = Some(resolver);
+        self
+    }
+
+    /// Sets the locator.
+    pub fn with_locator(mut self, locator: Arc<dyn Locator>) -> Self {
+        self.locator = Some(locator);
+        self
+    }
+
+    /// Sets all four roles from one value that plays them all (e.g. [`VlmRoles`], a scene oracle).
+    pub fn with_roles<R>(self, roles: Arc<R>) -> Self
+    where
+        R: Grounder + AmbiguityClassifier + Resolver + Locator + 'static,
+    {
+        self.with_grounder(Arc::clone(&roles) as Arc<dyn Grounder>)
+            .with_classifier(Arc::clone(&roles) as Arc<dyn AmbiguityClassifier>)
+            .with_resolver(Arc::clone(&roles) as Arc<dyn Resolver>)
+            .with_locator(roles as Arc<dyn Locator>)
+    }
+
+    /// Sets all four roles to [`VlmRoles`] over `vlm` with the default prompts.
+    pub fn with_vlm(self, vlm: Arc<dyn Vlm>) -> Self {
+        self.with_roles(Arc::new(VlmRoles::new(vlm)))
+    }
+
+    /// Adds a segmenter: each located object then gets the mask under its first point.
+    pub fn with_segmenter(mut self, segmenter: Arc<dyn Segmenter>) -> Self {
+        self.segmenter = Some(segmenter);
+        self
+    }
+
+    /// The most clarifying questions per task (default [`DEFAULT_MAX_QUESTIONS`]; at least 1).
+    pub fn with_max_questions(mut self, max_questions: usize) -> Self {
+        self.max_questions = Some(max_questions);
+        self
+    }
+
+    /// The agent. Errors ([`Error::Config`]): a role is missing, or `max_questions` is 0.
+    pub fn build(self) -> Result<Agent> {
+        let missing = |role: &str| Error::config(format!("the agent has no {role}"));
+        let max_questions = self.max_questions.unwrap_or(DEFAULT_MAX_QUESTIONS);
+        if max_questions == 0 {
+            return Err(Error::config("max_questions must be at least 1"));
+        }
+        Ok(Agent {
+            grounder: self.grounder.ok_or_else(|| missing("grounder"))?,
+            classifier: self
+                .classifier
+                .ok_or_else(|| missing("ambiguity classifier"))?,
+            resolver: self.resolver.ok_or_else(|| missing("resolver"))?,
+            locator: self.locator.ok_or_else(|| missing("locator"))?,
+            segmenter: self.segmenter,
+            max_questions,
+        })
+    }
+}
+
+impl Agent {
+    /// A builder with no roles set.
+    pub fn builder() -> AgentBuilder {
+        AgentBuilder::default()
+    }
+
+    /// An agent whose four roles are [`VlmRoles`] over `vlm` (default prompts, one question at most).
+    pub fn from_vlm(vlm: Arc<dyn Vlm>) -> Agent {
+        let roles = Arc::new(VlmRoles::new(vlm));
+        Agent {
+            grounder: Arc::clone(&roles) as Arc<dyn Grounder>,
+            classifier: Arc::clone(&roles) as Arc<dyn AmbiguityClassifier>,
+            resolver: Arc::clone(&roles) as Arc<dyn Resolver>,
+            locator: roles as Arc<dyn Locator>,
+            segmenter: None,
+            max_questions: DEFAULT_MAX_QUESTIONS,
+        }
+    }
+
+    /// The most clarifying questions per task.
+    pub fn max_questions(&self) -> usize {
+        self.max_questions
+    }
+
+    /// Turns 1 and 2 on `task` in `observation`.
+    pub async fn assess(&self, observation: Arc<Observation>, task: &str) -> Result<Episode> {
+        self.assess_dialogue(Dialogue::new(observation, task)).await
+    }
+
+    /// Turns 1 and 2 on a prepared dialogue (e.g. one carrying the scene's object list for a KnowNo
+    /// classifier). The dialogue should have no messages yet.
+    pub async fn assess_dialogue(&self, mut dialogue: Dialogue) -> Result<Episode> {
+        let objects = self.grounder.ground(&mut dialogue).await?;
+        let ground_prompt = format!("{IMAGE_MARKER}\n{}", prompts::task_text(dialogue.task()));
+        let mut episode = Episode {
+            agent: self.clone(),
+            dialogue,
+            turns: vec![Turn::Ground {
+                prompt: ground_prompt,
+                reply: objects.clone(),
+            }],
+            questions: Vec::new(),
+            answers: Vec::new(),
+            assessment: Assessment::Clear {
+                objects: objects.task_objects.clone(),
+            },
+        };
+        episode.classify(objects).await?;
+        Ok(episode)
+    }
+
+    /// The whole loop: assess, ask `user` while the task is ambiguous (at most `max_questions` times),
+    /// resolve, and locate the final objects.
+    pub async fn run(
+        &self,
+        observation: Arc<Observation>,
+        task: &str,
+        user: &dyn User,
+    ) -> Result<Resolution> {
+        let mut episode = self.assess(observation, task).await?;
+        while let Some(question) = episode.pending_question().map(str::to_owned) {
+            let answer = user.answer(&question).await?;
+            episode.resolve(&answer).await?;
+        }
+        let located = episode.locate().await?;
+        Ok(episode.into_resolution(located))
+    }
+}
+
+/// What the agent concluded about a task.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+#[serde(tag = "assessment", rename_all = "snake_case")]
+#[non_exhaustive]
+pub enum Assessment {
+    /// Every object is identified: act on `objects`.
+    Clear {
+        /// The objects to act on.
+        objects: Vec<String>,
+    },
+    /// The task is ambiguous in this scene: ask `question`.
+    Ambiguous {
+        /// The objects as grounded so far (some may be generic, e.g. `"block"`).
+        objects: Vec<String>,
+        /// Why it is ambiguous.
+        explanation: String,
+        /// What to ask the user.
+        question: String,
+    },
+}
+
+impl Assessment {
+    /// The objects (final when clear, provisional when ambiguous).
+    pub fn objects(&self) -> &[String] {
+        match self {
+            Assessment::Clear { objects } | Assessment::Ambiguous { objects, .. } => objects,
+        }
+    }
+
+    /// Whether a question is pending.
+    pub fn is_ambiguous(&self) -> bool {
+        matches!(self, Assessment::Ambiguous { .. })
+    }
+
+    /// The pending question, if any.
+    pub fn question(&self) -> Option<&str> {
+        match self {
+            Assessment::Ambiguous { question, .. } => Some(question),
+            Assessment::Clear { .. } => None,
+        }
+    }
+}
+
+/// One dialogue turn with the JSON the model produced.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+#[serde(tag = "turn", rename_all = "snake_case")]
+#[non_exhaustive]
+pub enum Turn {
+    /// Turn 1: the task → the objects it names.
+    Ground {
+        /// The user's message (`<image>\nTASK DESCRIPTION: …`).
+        prompt: String,
+        /// The model's reply.
+        reply: TaskObjects,
+    },
+    /// Turn 2: "Is the task ambiguous?" → the verdict.
+    Classify {
+        /// The user's message.
+        prompt: String,
+        /// The model's reply.
+        reply: AmbiguityVerdict,
+    },
+    /// Turn 3: the user's answer → the resolved objects.
+    Resolve {
+        /// The user's answer.
+        prompt: String,
+        /// The model's reply.
+        reply: TaskObjects,
+    },
+}
+
+/// One object found in the image.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[non_exhaustive]
+pub struct LocatedObject {
+    /// The object's name, as the dialogue resolved it.
+    pub name: String,
+    /// Where it is, in pixels of the original image (empty when the locator found none).
+    pub points: Vec<Point>,
+    /// Its mask under the first point, when a segmenter is configured and a point was found (serialised
+    /// as its width, height and area).
+    #[serde(serialize_with = "mask_summary")]
+    pub mask: Option<Mask>,
+    /// The first point in the camera frame (metres), when the observation has depth and intrinsics and
+    /// the depth there is valid.
+    pub point_3d: Option<Point3>,
+}
+
+fn mask_summary<S: Serializer>(mask: &Option<Mask>, serializer: S) -> Result<S::Ok, S::Error> {
+    #[derive(Serialize)]
+    struct Summary {
+        width: u32,
+        height: u32,
+        area: usize,
+    }
+    mask.as_ref()
+        .map(|m| Summary {
+            width: m.width(),
+            height: m.height(),
+            area: m.area(),
+        })
+        .serialize(serializer)
+}
+
+/// The outcome of [`Agent::run`]: the turns with their JSON, the questions and answers, the final
+/// objects and where they are. Serialises to JSON (masks as summaries).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[non_exhaustive]
+pub struct Resolution {
+    /// The task as given.
+    pub task: String,
+    /// Every dialogue turn, in order.
+    pub turns: Vec<Turn>,
+    /// The clarifying questions asked, in order.
+    pub questions: Vec<String>,
+    /// The user's answers, in order.
+    pub answers: Vec<String>,
+    /// The final objects.
+    pub objects: Vec<String>,
+    /// The final objects, located.
+    pub located: Vec<LocatedObject>,
+}
+
+/// One task in progress: the dialogue so far and the current assessment.
+#[derive(Clone, Debug)]
+pub struct Episode {
+    agent: Agent,
+    dialogue: Dialogue,
+    assessment: Assessment,
+    turns: Vec<Turn>,
+    questions: Vec<String>,
+    answers: Vec<String>,
+}
+
+impl Episode {
+    /// The current assessment.
+    pub fn assessment(&self) -> &Assessment {
+        &self.assessment
+    }
+
+    /// The pending question, if the task is (still) ambiguous.
+    pub fn pending_question(&self) -> Option<&str> {
+        self.assessment.question()
+    }
+
+    /// The current objects.
+    pub fn objects(&self) -> &[String] {
+        self.assessment.objects()
+    }
+
+    /// The conversation so far.
+    pub fn dialogue(&self) -> &Dialogue {
+        &self.dialogue
+    }
+
+    /// The turns so far.
+    pub fn turns(&self) -> &[Turn] {
+        &self.turns
+    }
+
+    /// The questions asked so far.
+    pub fn questions(&self) -> &[String] {
+        &self.questions
+    }
+
+    /// The answers given so far.
+    pub fn answers(&self) -> &[String] {
+        &self.answers
+    }
+
+    /// Turn 2 on the current conversation; sets the assessment.
+    async fn classify(&mut self, objects: TaskObjects) -> Result<()> {
+        let verdict = self
+            .agent
+            .classifier
+            .classify(&mut self.dialogue, &objects)
+            .await?;
+        self.turns.push(Turn::Classify {
+            prompt: prompts::AMBIGUITY_QUESTION.to_owned(),
+            reply: verdict.clone(),
+        });
+        self.assessment = if verdict.task_ambiguous {
+            self.questions.push(verdict.clarifying_question.clone());
+            Assessment::Ambiguous {
+                objects: objects.task_objects,
+                explanation: verdict.explanation,
+                question: verdict.clarifying_question,
+            }
+        } else {
+            Assessment::Clear {
+                objects: objects.task_objects,
+            }
+        };
+        Ok(())
+    }
+
+    /// Turn 3 with the user's `answer`; then, if fewer than `max_questions` questions were asked, turn 2
+    /// again, which may bring a follow-up question. Once the limit is reached the resolved objects are
+    /// final.
+    ///
+    /// Errors: [`Error::Config`] when no question is pending; whatever the roles return.
+    pub async fn resolve(&mut self, answer: &str) -> Result<&Assessment> {
+        if !self.assessment.is_ambiguous() {
+            return Err(Error::config(
+                "resolve: no question is pending (the task is clear)",
+            ));
+        }
+        let objects = self
+            .agent
+            .resolver
+            .resolve(&mut self.dialogue, answer)
+            .await?;
+        self.answers.push(answer.to_owned());
+        self.turns.push(Turn::Resolve {
+            prompt: answer.to_owned(),
+            reply: objects.clone(),
+        });
+        if self.questions.len() < self.agent.max_questions {
+            self.classify(objects).await?;
+        } else {
+            self.assessment = Assessment::Clear {
+                objects: objects.task_objects,
+            };
+        }
+        Ok(&self.assessment)
+    }
+
+    /// Locates each current object (one fresh locator conversation each, in order), with its mask when a
+    /// segmenter is configured and its 3-D point when depth and intrinsics are known.
+    pub async fn locate(&self) -> Result<Vec<LocatedObject>> {
+        let observation = self.dialogue.observation();
+        let mut located = Vec::with_capacity(self.objects().len());
+        for name in self.objects() {
+            let points = self.agent.locator.locate(observation, name).await?;
+            let first = points.first().copied();
+            let mask = match (&self.agent.segmenter, first) {
+                (Some(segmenter), Some(p)) => Some(segmenter.segment(observation, &[p]).await?),
+                _ => None,
+            };
+            located.push(LocatedObject {
+                name: name.clone(),
+                point_3d: first.and_then(|p| observation.point_3d(p)),
+                points,
+                mask,
+            });
+        }
+        Ok(located)
+    }
+
+    /// The episode as a [`Resolution`], with `located` from [`Episode::locate`].
+    pub fn into_resolution(self, located: Vec<LocatedObject>) -> Resolution {
+        Resolution {
+            task: self.dialogue.task().to_owned(),
+            objects: self.assessment.objects().to_vec(),
+            turns: self.turns,
+            questions: self.questions,
+            answers: self.answers,
+            located,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use async_trait::async_trait;
+
+    use super::*;
+    use crate::scene::{DepthMap, Intrinsics};
+    use crate::user::ScriptedUser;
+    use crate::vlm_roles::test_vlm::QueueVlm;
+
+    const GROUND_AMBIGUOUS: &str = r#"{"task_objects":["block","green bowl"]}"#;
+    const AMBIGUOUS: &str = r#"{"task_ambiguous":true,"explanation":"There are multiple blocks","clarifying_question":"Which block do you mean?"}"#;
+    const CLEAR: &str = r#"{"task_ambiguous":false,"explanation":"All objects are uniquely identified","clarifying_question":"Everything is clear"}"#;
+    const STILL_AMBIGUOUS: &str = r#"{"task_ambiguous":true,"explanation":"There are multiple red blocks","clarifying_question":"Which red block do you mean?"}"#;
+    const POINT_A: &str = r#"<point x="25.0" y="50.0" alt="a">a</point>"#;
+    const POINT_B: &str = r#"<point x="75.0" y="50.0" alt="b">b</point>"#;
+
+    fn observation() -> Arc<Observation> {
+        Arc::new(Observation::new(image::RgbImage::new(100, 40)).unwrap())
+    }
+
+    fn agent(vlm: &Arc<QueueVlm>, max_questions: usize) -> Agent {
+        Agent::builder()
+            .with_vlm(Arc::clone(vlm) as Arc<dyn Vlm>)
+            .with_max_questions(max_questions)
+            .build()
+            .unwrap()
+    }
+
+    #[tokio::test]
+    async fn a_clear_task_asks_nothing() {
+        let vlm = Arc::new(QueueVlm::new(&[
+            r#"{"task_objects":["red block","green bowl"]}"#,
+            CLEAR,
+            POINT_A,
+            POINT_B,
+        ]));
+        let agent = agent(&vlm, 1);
+        let user = ScriptedUser::new(Vec::<String>::new());
+        let r = agent
+            .run(observation(), "Put the red block in the green bowl.", &user)
+            .await
+            .unwrap();
+        assert!(r.questions.is_empty() && r.answers.is_empty());
+        assert!(user.questions().is_empty());
+        assert_eq!(r.objects, ["red block", "green bowl"]);
+        assert_eq!(r.turns.len(), 2);
+        assert_eq!(r.located.len(), 2);
+        assert_eq!(r.located[0].points, [Point::new(25.0, 20.0)]);
+        assert_eq!(r.located[1].points, [Point::new(75.0, 20.0)]);
+        assert_eq!(r.located[0].mask, None);
+        assert_eq!(r.located[0].point_3d, None);
+        assert_eq!(vlm.left(), 0);
+    }
+
+    #[tokio::test]
+    async fn an_ambiguous_task_is_resolved_with_one_question_by_default() {
+        let vlm = Arc::new(QueueVlm::new(&[
+            GROUND_AMBIGUOUS,
+            AMBIGUOUS,
+            r#"{"task_objects":["red block","green bowl"]}"#,
+            POINT_A,
+            POINT_B,
+        ]));
+        let agent = agent(&vlm, 1);
+        let mut episode = agent
+            .assess(observation(), "Put the block in the green bowl.")
+            .await
+            .unwrap();
+        assert_eq!(
+            episode.assessment(),
+            &Assessment::Ambiguous {
+                objects: vec!["block".into(), "green bowl".into()],
+                explanation: "There are multiple blocks".into(),
+                question: "Which block do you mean?".into(),
+            }
+        );
+        let after = episode.resolve("I mean the red block").await.unwrap();
+        assert_eq!(
+            after,
+            &Assessment::Clear {
+                objects: vec!["red block".into(), "green bowl".into()]
+            }
+        );
+        // One question is the limit: turn 2 is not asked again (3 model calls so far).
+        assert_eq!(vlm.requests().len(), 3);
+        assert_eq!(episode.dialogue().messages().len(), 6);
+        let located = episode.locate().await.unwrap();
+        assert_eq!(located.len(), 2);
+        assert_eq!(located[0].name, "red block");
+        let err = episode.resolve("again").await.unwrap_err();
+        assert!(matches!(err, Error::Config { .. }), "{err}");
+    }
+
+    #[tokio::test]
+    async fn a_useless_answer_brings_a_follow_up_question() {
+        let vlm = Arc::new(QueueVlm::new(&[
+            GROUND_AMBIGUOUS,
+            AMBIGUOUS,
+            r#"{"task_objects":["red block","green bowl"]}"#,
+            STILL_AMBIGUOUS,
+            r#"{"task_objects":["red block on the left","green bowl"]}"#,
+            POINT_A,
+            POINT_B,
+        ]));
+        let agent = agent(&vlm, 2);
+        let user = ScriptedUser::new(["the red one", "the left one"]);
+        let r = agent
+            .run(observation(), "Put the block in the green bowl.", &user)
+            .await
+            .unwrap();
+        assert_eq!(
+            r.questions,
+            ["Which block do you mean?", "Which red block do you mean?"]
+        );
+        assert_eq!(user.questions(), r.questions);
+        assert_eq!(r.answers, ["the red one", "the left one"]);
+        assert_eq!(r.objects, ["red block on the left", "green bowl"]);
+        let kinds: Vec<&str> = r
+            .turns
+            .iter()
+            .map(|t| match t {
+                Turn::Ground { .. } => "ground",
+                Turn::Classify { .. } => "classify",
+                Turn::Resolve { .. } => "resolve",
+            })
+            .collect();
+        assert_eq!(
+            kinds,
+            ["ground", "classify", "resolve", "classify", "resolve"]
+        );
+        // Turn 2 of round two sees the whole conversation: 7 messages with its question.
+        let requests = vlm.requests();
+        assert_eq!(requests[3].messages.len(), 7);
+        assert_eq!(
+            requests[3].messages[6].joined_text(),
+            "Is the task ambiguous?"
+        );
+        assert_eq!(vlm.left(), 0);
+    }
+
+    #[tokio::test]
+    async fn a_follow_up_round_can_end_clear() {
+        let vlm = Arc::new(QueueVlm::new(&[
+            GROUND_AMBIGUOUS,
+            AMBIGUOUS,
+            r#"{"task_objects":["red block","green bowl"]}"#,
+            CLEAR,
+            POINT_A,
+            POINT_B,
+        ]));
+        let user = ScriptedUser::new(["I mean the red block"]);
+        let r = agent(&vlm, 3)
+            .run(observation(), "Put the block in the green bowl.", &user)
+            .await
+            .unwrap();
+        assert_eq!(r.questions.len(), 1);
+        assert_eq!(r.turns.len(), 4);
+        assert_eq!(r.objects, ["red block", "green bowl"]);
+    }
+
+    #[tokio::test]
+    async fn running_out_of_answers_is_an_error() {
+        let vlm = Arc::new(QueueVlm::new(&[GROUND_AMBIGUOUS, AMBIGUOUS]));
+        let user = ScriptedUser::new(Vec::<String>::new());
+        let err = agent(&vlm, 1)
+            .run(observation(), "Put the block in the green bowl.", &user)
+            .await
+            .unwrap_err();
+        assert!(matches!(err, Error::Config { .. }), "{err}");
+    }
+
+    #[derive(Debug)]
+    struct BoxSegmenter;
+
+    #[async_trait]
+    impl Segmenter for BoxSegmenter {
+        async fn segment(&self, observation: &Arc<Observation>, points: &[Point]) -> Result<Mask> {
+            assert_eq!(points.len(), 1, "one point per object");
+            let (w, h) = (observation.width(), observation.height());
+            let p = points[0];
+            let bits = (0..h)
+                .flat_map(|y| {
+                    (0..w)
+                        .map(move |x| (x as f32 - p.x).abs() < 3.0 && (y as f32 - p.y).abs() < 3.0)
+                })
+                .collect();
+            Mask::new(w, h, bits)
+        }
+    }
+
+    #[tokio::test]
+    async fn masks_depth_and_a_locator_miss() {
+        let obs = Observation::new(image::RgbImage::new(100, 40))
+            .unwrap()
+            .with_depth(DepthMap::new(100, 40, vec![1.5; 4000]).unwrap())
+            .unwrap()
+            .with_intrinsics(Intrinsics {
+                fx: 50.0,
+                fy: 50.0,
+                cx: 50.0,
+                cy: 20.0,
+            });
+        let vlm = Arc::new(QueueVlm::new(&[
+            r#"{"task_objects":["red block","green bowl"]}"#,
+            CLEAR,
+            r#"<points x1="25.0" y1="50.0" x2="30.0" y2="50.0" alt="a">a</points>"#,
+            "There are none.",
+        ]));
+        let agent = Agent::builder()
+            .with_vlm(Arc::clone(&vlm) as Arc<dyn Vlm>)
+            .with_segmenter(Arc::new(BoxSegmenter))
+            .build()
+            .unwrap();
+        let user = ScriptedUser::new(Vec::<String>::new());
+        let r = agent
+            .run(Arc::new(obs), "Put the red block in the green bowl.", &user)
+            .await
+            .unwrap();
+        let block = &r.located[0];
+        assert_eq!(block.points.len(), 2);
+        let mask = block.mask.as_ref().unwrap();
+        assert!(mask.contains(Point::new(25.0, 20.0)) && !mask.contains(Point::new(30.0, 20.0)));
+        let p3 = block.point_3d.unwrap();
+        assert!((p3.x - (-0.75)).abs() < 1e-6 && p3.y.abs() < 1e-6 && (p3.z - 1.5).abs() < 1e-6);
+        let bowl = &r.located[1];
+        assert!(bowl.points.is_empty() && bowl.mask.is_none() && bowl.point_3d.is_none());
+
+        let json = serde_json::to_value(&r).unwrap();
+        assert_eq!(json["task"], "Put the red block in the green bowl.");
+        assert_eq!(json["turns"][0]["turn"], "ground");
+        assert_eq!(
+            json["turns"][0]["prompt"],
+            "<image>\nTASK DESCRIPTION: Put the red block in the green bowl."
+        );
+        assert_eq!(json["turns"][0]["reply"]["task_objects"][0], "red block");
+        assert_eq!(json["turns"][1]["turn"], "classify");
+        assert_eq!(json["turns"][1]["reply"]["task_ambiguous"], false);
+        assert_eq!(json["located"][0]["mask"]["area"], mask.area());
+        assert_eq!(json["located"][0]["points"][0]["x"], 25.0);
+        assert_eq!(json["located"][1]["mask"], serde_json::Value::Null);
+        assert_eq!(json["objects"][1], "green bowl");
+    }
+
+    #[tokio::test]
+    async fn builder_checks_roles_and_limits() {
+        let err = Agent::builder().build().unwrap_err();
+        assert!(
+            matches!(&err, Error::Config { reason } if reason.contains("grounder")),
+            "{err}"
+        );
+        let vlm = Arc::new(QueueVlm::new(&[]));
+        let err = Agent::builder()
+            .with_vlm(Arc::clone(&vlm) as Arc<dyn Vlm>)
+            .with_max_questions(0)
+            .build()
+            .unwrap_err();
+        assert!(matches!(err, Error::Config { .. }), "{err}");
+        let roles = Arc::new(VlmRoles::new(Arc::clone(&vlm) as Arc<dyn Vlm>));
+        let err = Agent::builder()
+            .with_grounder(Arc::clone(&roles) as Arc<dyn Grounder>)
+            .with_classifier(Arc::clone(&roles) as Arc<dyn AmbiguityClassifier>)
+            .with_resolver(Arc::clone(&roles) as Arc<dyn Resolver>)
+            .build()
+            .unwrap_err();
+        assert!(
+            matches!(&err, Error::Config { reason } if reason.contains("locator")),
+            "{err}"
+        );
+        let agent = Agent::from_vlm(vlm as Arc<dyn Vlm>);
+        assert_eq!(agent.max_questions(), DEFAULT_MAX_QUESTIONS);
+    }
+
+    #[tokio::test]
+    async fn a_failing_role_surfaces_its_error() {
+        let vlm = Arc::new(QueueVlm::new(&["not json"]));
+        let err = agent(&vlm, 1)
+            .assess(observation(), "Pick up the block.")
+            .await
+            .unwrap_err();
+        assert!(matches!(err, Error::MalformedOutput { .. }), "{err}");
+    }
+}
