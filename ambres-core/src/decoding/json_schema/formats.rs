@@ -9,12 +9,16 @@ const YEAR: &str = "(?:000[1-9]|00[1-9][0-9]|0[1-9][0-9]{2}|[1-9][0-9]{3})";
 const LEAP_YEAR: &str =
     "(?:[0-9]{2}(?:0[48]|[2468][048]|[13579][26])|(?:0[48]|[2468][048]|[13579][26])00)";
 
-/// RFC 3339 `full-date` with real month lengths.
-const DATE: &str = concat!(
-    "(?:(?:000[1-9]|00[1-9][0-9]|0[1-9][0-9]{2}|[1-9][0-9]{3})-",
-    "(?:(?:0[13578]|1[02])-(?:0[1-9]|[12][0-9]|3[01])|(?:0[469]|11)-(?:0[1-9]|[12][0-9]|30)|02-(?:0[1-9]|1[0-9]|2[0-8]))",
-    "|(?:[0-9]{2}(?:0[48]|[2468][048]|[13579][26])|(?:0[48]|[2468][048]|[13579][26])00)-02-29)"
+/// Days of a month, by month (leap days handled with [`LEAP_YEAR`]).
+const MONTH_DAY: &str = concat!(
+    "(?:(?:0[13578]|1[02])-(?:0[1-9]|[12][0-9]|3[01])|(?:0[469]|11)-(?:0[1-9]|[12][0-9]|30)",
+    "|02-(?:0[1-9]|1[0-9]|2[0-8]))"
 );
+
+/// RFC 3339 `full-date` with real month lengths.
+fn date() -> String {
+    format!("(?:{YEAR}-{MONTH_DAY}|{LEAP_YEAR}-02-29)")
+}
 
 /// RFC 3339 `full-time` without leap seconds, upper-case `Z`, at most 9 fraction digits.
 const TIME: &str = concat!(
@@ -41,9 +45,9 @@ pub(super) struct Format {
 /// The format `name`, when supported.
 pub(super) fn format(name: &str) -> Option<Format> {
     let (regex, min_len, max_len) = match name {
-        "date" => (DATE.to_string(), 10, 10),
+        "date" => (date(), 10, 10),
         "time" => (TIME.to_string(), 9, 24),
-        "date-time" => (format!("{DATE}T{TIME}"), 20, 35),
+        "date-time" => (format!("{}T{TIME}", date()), 20, 35),
         "uuid" => (UUID.to_string(), 36, 36),
         "email" => (EMAIL.to_string(), 6, 130),
         _ => return None,
@@ -62,12 +66,6 @@ mod tests {
 
     fn full(name: &str) -> Regex {
         Regex::new(&format!("^(?:{})$", format(name).unwrap().regex)).unwrap()
-    }
-
-    #[test]
-    fn year_constants_agree_with_the_date_regex() {
-        assert!(DATE.contains(YEAR));
-        assert!(DATE.contains(LEAP_YEAR));
     }
 
     #[test]

@@ -105,7 +105,7 @@ pub(super) fn encoded_class(class: &ClassUnicode) -> Option<String> {
     let mut raw = class.clone();
     raw.difference(&must_escape);
     let mut parts = Vec::new();
-    if raw.ranges().first().is_some() {
+    if !raw.ranges().is_empty() {
         let mut set = String::from("[");
         for r in raw.ranges() {
             if r.start() == r.end() {
