@@ -679,6 +679,18 @@ mod tests {
     }
 
     #[test]
+    fn invalid_utf8_is_decoded_lossily_at_the_end_only() {
+        let mut parrot = Parrot::new("");
+        // "é" split over two tokens is fine; a lone 0xff is not UTF-8.
+        parrot.reply = vec![0xc3, 0xa9, 0xff, b'a'].into();
+        let reply = LocalVlm::new(Arc::new(parrot))
+            .generate(&request())
+            .unwrap();
+        assert_eq!(reply.text, "é\u{fffd}a");
+        assert_eq!(reply.generated_tokens, 4);
+    }
+
+    #[test]
     fn runs_without_a_tokio_runtime() {
         let v = vlm("ok");
         let reply = v.generate(&request()).unwrap();
