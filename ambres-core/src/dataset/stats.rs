@@ -64,7 +64,7 @@ impl fmt::Display for StatsTable<'_> {
             "| split | images | samples | ambiguous | clear | single-object |"
         )?;
         for k in AmbiguityKind::ALL {
-            write!(f, " {} |", k.name())?;
+            write!(f, " kind {} |", k.name())?;
         }
         writeln!(f)?;
         write!(f, "|---|---:|---:|---:|---:|---:|")?;

@@ -203,6 +203,35 @@ pub struct CalibrationSummary {
     pub coverage_samples: usize,
 }
 
+impl CalibrationSummary {
+    /// A calibration on `split` of `samples` samples giving `qhat` at `epsilon` and `temperature`; no
+    /// coverage yet.
+    pub fn new(
+        split: impl Into<String>,
+        samples: usize,
+        epsilon: f64,
+        qhat: f64,
+        temperature: f64,
+    ) -> Self {
+        CalibrationSummary {
+            split: split.into(),
+            samples,
+            epsilon,
+            qhat,
+            temperature,
+            coverage: None,
+            coverage_samples: 0,
+        }
+    }
+
+    /// Sets the empirical coverage and its denominator.
+    pub fn with_coverage(mut self, coverage: Option<f64>, samples: usize) -> Self {
+        self.coverage = coverage;
+        self.coverage_samples = samples;
+        self
+    }
+}
+
 /// The report of one evaluation run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[non_exhaustive]
