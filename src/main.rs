@@ -16,13 +16,20 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Run the whole dialogue on a generated tabletop scene (mock backend, no downloads).
+    Demo(cli::demo::DemoArgs),
+    /// Resolve one task on one image, asking on the terminal when it is ambiguous.
+    Ask(cli::ask::AskArgs),
     // Each subcommand lives in its own module under src/cli/.
 }
 
 fn main() -> ExitCode {
     cli::init_tracing();
     let cli = Cli::parse();
-    let result: Result<ExitCode, cli::CliError> = match cli.command {};
+    let result: Result<ExitCode, cli::CliError> = match cli.command {
+        Command::Demo(args) => cli::demo::run(args),
+        Command::Ask(args) => cli::ask::run(args),
+    };
     match result {
         Ok(code) => code,
         Err(err) => err.report(),

@@ -1,5 +1,10 @@
 //! The subcommands of the `ambres` binary, one module each, and what they share.
 
+pub mod annotate;
+pub mod ask;
+pub mod backend;
+pub mod demo;
+
 use std::process::ExitCode;
 
 /// An error that ends a subcommand: printed on stderr, with its exit code.
@@ -12,6 +17,14 @@ pub struct CliError {
 }
 
 impl CliError {
+    /// An error for refused input (exit code 2): a bad argument, an unreadable or corrupt input file.
+    pub fn refused(error: impl Into<anyhow::Error>) -> Self {
+        CliError {
+            code: 2,
+            error: error.into(),
+        }
+    }
+
     /// Prints the error chain on stderr and returns the exit code.
     pub fn report(self) -> ExitCode {
         eprintln!("error: {:#}", self.error);
@@ -26,6 +39,16 @@ impl<E: Into<anyhow::Error>> From<E> for CliError {
             error: error.into(),
         }
     }
+}
+
+/// A multi-threaded Tokio runtime for the async library calls of a subcommand.
+pub fn runtime() -> Result<tokio::runtime::Runtime, CliError> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| {
+            CliError::from(anyhow::Error::new(e).context("cannot start the async runtime"))
+        })
 }
 
 /// Logs to stderr, filtered by `RUST_LOG` (default `warn`).

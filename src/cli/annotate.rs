@@ -1,0 +1,159 @@
+//! Draws resolved objects onto the scene image: a marker at each point and the object's name beside it,
+//! in an embedded 8×8 bitmap font (no system font needed).
+
+use image::{Rgb, RgbImage};
+
+use ambres::scene::Point;
+
+/// One thing to draw: a labelled object with its points.
+#[derive(Clone, Debug)]
+pub struct Mark {
+    /// The label (the object's name).
+    pub label: String,
+    /// Where it is, in pixels of the image.
+    pub points: Vec<Point>,
+}
+
+/// Marker colours, one per object in turn; chosen to stand out on a table.
+const PALETTE: [[u8; 3]; 6] = [
+    [255, 0, 255],
+    [0, 230, 255],
+    [255, 255, 0],
+    [0, 255, 0],
+    [255, 128, 0],
+    [255, 255, 255],
+];
+const OUTLINE: Rgb<u8> = Rgb([0, 0, 0]);
+
+/// A copy of `image` with every mark drawn: a ring with a cross at each point and the label next to it on
+/// a dark box. Text scales with the image (8×8 glyphs, doubled from 640 px wide). Points outside the
+/// image are drawn clipped; characters outside ASCII are drawn as `?`.
+pub fn annotate(image: &RgbImage, marks: &[Mark]) -> RgbImage {
+    let mut out = image.clone();
+    let scale = (image.width() / 320).clamp(1, 4) as i64;
+    for (i, mark) in marks.iter().enumerate() {
+        let colour = Rgb(PALETTE[i % PALETTE.len()]);
+        for point in &mark.points {
+            let (x, y) = (point.x.round() as i64, point.y.round() as i64);
+            draw_marker(&mut out, x, y, 5 * scale, colour);
+            draw_label(
+                &mut out,
+                x + 8 * scale,
+                y - 4 * scale,
+                &mark.label,
+                scale,
+                colour,
+            );
+        }
+    }
+    out
+}
+
+fn put(image: &mut RgbImage, x: i64, y: i64, colour: Rgb<u8>) {
+    if x >= 0 && y >= 0 && x < i64::from(image.width()) && y < i64::from(image.height()) {
+        image.put_pixel(x as u32, y as u32, colour);
+    }
+}
+
+/// A ring of radius `r` and a short cross at its centre, in `colour` over a black outline.
+fn draw_marker(image: &mut RgbImage, cx: i64, cy: i64, r: i64, colour: Rgb<u8>) {
+    let arm = r / 2 + 1;
+    for (thickness, paint) in [(1, OUTLINE), (0, colour)] {
+        let ring_width = 0.7 + thickness as f64;
+        for dy in -r - 2..=r + 2 {
+            for dx in -r - 2..=r + 2 {
+                let d = ((dx * dx + dy * dy) as f64).sqrt();
+                let on_ring = (d - r as f64).abs() <= ring_width;
+                let on_cross = (dx.abs() <= thickness && dy.abs() <= arm + thickness)
+                    || (dy.abs() <= thickness && dx.abs() <= arm + thickness);
+                if on_ring || on_cross {
+                    put(image, cx + dx, cy + dy, paint);
+                }
+            }
+        }
+    }
+}
+
+/// `text` at `(x, y)` (top left), glyphs `8 × scale` pixels, on a black box with a one-glyph-pixel margin.
+fn draw_label(image: &mut RgbImage, x: i64, y: i64, text: &str, scale: i64, colour: Rgb<u8>) {
+    let glyphs: Vec<[u8; 8]> = text
+        .chars()
+        .map(|c| {
+            let code = if c.is_ascii() && !c.is_ascii_control() {
+                c as usize
+            } else {
+                '?' as usize
+            };
+            font8x8::legacy::BASIC_LEGACY[code]
+        })
+        .collect();
+    let width = glyphs.len() as i64 * 8 * scale;
+    for by in y - scale..y + 9 * scale {
+        for bx in x - scale..x + width + scale {
+            put(image, bx, by, OUTLINE);
+        }
+    }
+    for (i, glyph) in glyphs.iter().enumerate() {
+        for (row, bits) in glyph.iter().enumerate() {
+            for col in 0..8 {
+                if bits & (1 << col) != 0 {
+                    for sy in 0..scale {
+                        for sx in 0..scale {
+                            let px = x + (i as i64 * 8 + col) * scale + sx;
+                            let py = y + row as i64 * scale + sy;
+                            put(image, px, py, colour);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn marks_change_pixels_at_the_point_and_label() {
+        let image = RgbImage::from_pixel(100, 60, Rgb([128, 128, 128]));
+        let marks = [Mark {
+            label: "A".into(),
+            points: vec![Point::new(20.0, 30.0)],
+        }];
+        let out = annotate(&image, &marks);
+        assert_eq!(out.dimensions(), image.dimensions());
+        assert_eq!(
+            out.get_pixel(20, 30),
+            &Rgb(PALETTE[0]),
+            "cross at the point"
+        );
+        assert_eq!(out.get_pixel(25, 30), &Rgb(PALETTE[0]), "ring at radius 5");
+        // The label box starts 8 px right of the point; "A" has set pixels in its first rows.
+        let label_pixels = (28..36)
+            .flat_map(|x| (26..34).map(move |y| (x, y)))
+            .filter(|&(x, y)| out.get_pixel(x, y) == &Rgb(PALETTE[0]))
+            .count();
+        assert!(label_pixels > 5, "label drawn ({label_pixels} pixels)");
+        assert_eq!(
+            out.get_pixel(90, 5),
+            &Rgb([128, 128, 128]),
+            "far pixels untouched"
+        );
+    }
+
+    #[test]
+    fn points_off_the_image_and_odd_text_do_not_panic() {
+        let image = RgbImage::from_pixel(10, 10, Rgb([0, 0, 0]));
+        let marks = [Mark {
+            label: "bloc ✓ é".into(),
+            points: vec![
+                Point::new(-50.0, 5.0),
+                Point::new(9.9, 9.9),
+                Point::new(1e9, -1e9),
+            ],
+        }];
+        let out = annotate(&image, &marks);
+        assert_eq!(out.dimensions(), (10, 10));
+    }
+}

@@ -1,0 +1,120 @@
+//! Choosing the backend at run time: `--backend NAME` (default `mock`) and each backend's own options.
+//!
+//! To add a backend: give it its options in [`BackendArgs`] (each behind its `#[cfg(feature = …)]`), its
+//! name in [`COMPILED_IN`], and one match arm in [`BackendArgs::build`] behind the same `cfg`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use ambres::model::Vlm;
+use ambres::scene::Observation;
+
+use super::CliError;
+
+/// The sidecar annotation of an image, as `ambres demo` and `ambres dataset generate` write it:
+/// `scene.png` → `scene.annotation.json`.
+pub fn sidecar(image: &Path) -> PathBuf {
+    image.with_extension("annotation.json")
+}
+
+/// The backends compiled into this binary, in the order `--help` and errors list them.
+pub const COMPILED_IN: &[&str] = &[
+    #[cfg(feature = "mock")]
+    "mock",
+];
+
+/// Which backend answers, and its options (flatten this into a subcommand's arguments).
+#[derive(Debug, Clone, clap::Args)]
+pub struct BackendArgs {
+    /// The backend that runs the model (see the list of compiled-in backends in errors and docs).
+    #[arg(long, value_name = "NAME", default_value = "mock")]
+    pub backend: String,
+
+    /// mock: the scene annotation (JSON) the oracle answers from; default: the image's sidecar
+    /// `NAME.annotation.json`, which `ambres demo` writes next to its scene image.
+    #[cfg(feature = "mock")]
+    #[arg(long, value_name = "FILE")]
+    pub annotation: Option<PathBuf>,
+}
+
+/// What the chosen backend may need to know about the request.
+#[derive(Debug, Clone, Copy)]
+#[cfg_attr(not(feature = "mock"), allow(dead_code))]
+pub struct Scene<'a> {
+    /// The image the dialogue is about.
+    pub observation: &'a Arc<Observation>,
+    /// Where it was read from, when it came from a file.
+    pub image_path: Option<&'a Path>,
+    /// Its annotation, when the caller already has one (the demo's generated scene).
+    pub annotation: Option<&'a ambres::dataset::SceneAnnotation>,
+}
+
+impl BackendArgs {
+    /// Builds the chosen backend for `scene`. An unknown name is refused (exit code 2) with the list of
+    /// compiled-in backends.
+    #[cfg_attr(not(feature = "mock"), allow(unused_variables))]
+    pub fn build(&self, scene: Scene<'_>) -> Result<Arc<dyn Vlm>, CliError> {
+        match self.backend.as_str() {
+            #[cfg(feature = "mock")]
+            "mock" => mock::build(self, scene),
+            other => Err(CliError::refused(anyhow::anyhow!(
+                "unknown backend `{other}`; compiled in: {}",
+                if COMPILED_IN.is_empty() {
+                    "none".to_owned()
+                } else {
+                    COMPILED_IN.join(", ")
+                }
+            ))),
+        }
+    }
+}
+
+#[cfg(feature = "mock")]
+mod mock {
+    use std::path::Path;
+    use std::sync::Arc;
+
+    use ambres::dataset::SceneAnnotation;
+    use ambres::mock::SceneOracle;
+    use ambres::model::Vlm;
+    use anyhow::Context;
+
+    use super::{BackendArgs, CliError, Scene};
+
+    /// The scene oracle behind the real guided-decoding loop, answering from the scene's annotation:
+    /// the one given, else `--annotation`, else the image's sidecar, else a refusal saying how to give one.
+    pub fn build(args: &BackendArgs, scene: Scene<'_>) -> Result<Arc<dyn Vlm>, CliError> {
+        let annotation = match (scene.annotation, &args.annotation) {
+            (Some(annotation), _) => annotation.clone(),
+            (None, Some(path)) => read(path)?,
+            (None, None) => match scene.image_path.map(super::sidecar).filter(|p| p.exists()) {
+                Some(path) => read(&path)?,
+                None => {
+                    return Err(CliError::refused(ambres::Error::config(
+                        "the mock backend answers from a scene annotation and has none for this image: pass \
+                         --annotation FILE (`ambres demo` writes one next to its scene image as \
+                         NAME.annotation.json)",
+                    )));
+                }
+            },
+        };
+        let (w, h) = (scene.observation.width(), scene.observation.height());
+        if (annotation.width, annotation.height) != (w, h) {
+            return Err(CliError::refused(ambres::Error::config(format!(
+                "the annotation `{}` is for a {}×{} image, the image is {w}×{h}",
+                annotation.id, annotation.width, annotation.height
+            ))));
+        }
+        Ok(Arc::new(
+            SceneOracle::new(annotation).into_model().into_vlm(),
+        ))
+    }
+
+    fn read(path: &Path) -> Result<SceneAnnotation, CliError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| CliError::refused(ambres::Error::io(path, e)))?;
+        serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a scene annotation", path.display()))
+            .map_err(CliError::refused)
+    }
+}
