@@ -1,0 +1,189 @@
+//! `ambres dataset generate|stats` and `ambres eval` through the binary.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn ambres(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ambres"))
+        .args(args)
+        .output()
+        .expect("runs the ambres binary")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = ambres(args);
+    assert!(
+        out.status.success(),
+        "ambres {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// Every file under `dir` with a 64-bit FNV-1a hash of its bytes.
+fn hashes(dir: &Path) -> BTreeMap<String, u64> {
+    let mut out = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+                continue;
+            }
+            let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+            for b in std::fs::read(&path).unwrap() {
+                h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+            }
+            out.insert(path.strip_prefix(dir).unwrap().display().to_string(), h);
+        }
+    }
+    out
+}
+
+#[test]
+fn the_same_seed_generates_byte_identical_datasets() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b, c) = (
+        tmp.path().join("a"),
+        tmp.path().join("b"),
+        tmp.path().join("c"),
+    );
+    let generate = |dir: &Path, seed: &str| {
+        ok(&[
+            "dataset",
+            "generate",
+            "--out",
+            dir.to_str().unwrap(),
+            "--images",
+            "3",
+            "--tasks-per-image",
+            "5",
+            "--seed",
+            seed,
+        ])
+    };
+    let printed = generate(&a, "4");
+    assert!(printed.contains("wrote 15 image–task pairs"), "{printed}");
+    generate(&b, "4");
+    generate(&c, "5");
+    let (ha, hb, hc) = (hashes(&a), hashes(&b), hashes(&c));
+    // 2 splits × (data.json + scenes.json) + 3 images × 5 files.
+    assert_eq!(ha.len(), 4 + 15, "{ha:?}");
+    assert_eq!(ha, hb);
+    assert_ne!(ha, hc);
+    let stats = ok(&["dataset", "stats", a.to_str().unwrap()]);
+    assert!(
+        stats.contains("| split | images | samples | ambiguous | clear |"),
+        "{stats}"
+    );
+    assert!(
+        stats.lines().any(|l| l.starts_with("| test | 2 | 10 |")),
+        "{stats}"
+    );
+    // A folder that is not empty is refused with exit code 2.
+    let out = ambres(&[
+        "dataset",
+        "generate",
+        "--out",
+        a.to_str().unwrap(),
+        "--images",
+        "1",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not empty"));
+}
+
+#[test]
+fn eval_with_the_mock_reports_resumes_and_runs_knowno() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let data_s = data.to_str().unwrap();
+    ok(&[
+        "dataset",
+        "generate",
+        "--out",
+        data_s,
+        "--images",
+        "4",
+        "--tasks-per-image",
+        "6",
+        "--seed",
+        "2",
+    ]);
+    let out = tmp.path().join("eval");
+    let out_s = out.to_str().unwrap();
+    let table = ok(&[
+        "eval",
+        "--data",
+        data_s,
+        "--out",
+        out_s,
+        "--limit",
+        "9",
+        "--concurrency",
+        "3",
+    ]);
+    assert!(
+        table.contains("| mock:scene-oracle (vlm) | RGB | 1.00 | 1.00 | 1.00 | 1.00 |"),
+        "{table}"
+    );
+    for f in [
+        "report.json",
+        "report.md",
+        "report.png",
+        "samples.jsonl",
+        "run.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let png = image::open(out.join("report.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (900, 520));
+    // Re-running with the same folder resumes: nothing is evaluated again, the report is the same.
+    let again = ok(&["eval", "--data", data_s, "--out", out_s, "--limit", "9"]);
+    assert_eq!(again, table);
+    assert_eq!(
+        std::fs::read_to_string(out.join("samples.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        9
+    );
+
+    let knowno = tmp.path().join("knowno");
+    let table = ok(&[
+        "eval",
+        "--data",
+        data_s,
+        "--out",
+        knowno.to_str().unwrap(),
+        "--classifier",
+        "knowno",
+        "--calibrate-on",
+        "train",
+    ]);
+    assert!(table.contains("(knowno) | GT object list |"), "{table}");
+    assert!(
+        table.contains("## KnowNo calibration") && table.contains("qhat = "),
+        "{table}"
+    );
+
+    let refused = ambres(&[
+        "eval",
+        "--data",
+        data_s,
+        "--out",
+        out_s,
+        "--classifier",
+        "knowno",
+    ]);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--calibrate-on"));
+    let missing = ambres(&[
+        "eval",
+        "--data",
+        tmp.path().join("absent").to_str().unwrap(),
+    ]);
+    assert_eq!(missing.status.code(), Some(2));
+}
