@@ -20,6 +20,10 @@ enum Command {
     Demo(cli::demo::DemoArgs),
     /// Resolve one task on one image, asking on the terminal when it is ambiguous.
     Ask(cli::ask::AskArgs),
+    /// Generate or count simulated image–task datasets.
+    Dataset(cli::dataset::DatasetArgs),
+    /// Evaluate a backend on a dataset split (IoU, precision/recall/F1, resolution, point accuracy).
+    Eval(Box<cli::eval::EvalArgs>),
     // Each subcommand lives in its own module under src/cli/.
 }
 
@@ -29,6 +33,8 @@ fn main() -> ExitCode {
     let result: Result<ExitCode, cli::CliError> = match cli.command {
         Command::Demo(args) => cli::demo::run(args),
         Command::Ask(args) => cli::ask::run(args),
+        Command::Dataset(args) => cli::dataset::run(args),
+        Command::Eval(args) => cli::eval::run(*args),
     };
     match result {
         Ok(code) => code,

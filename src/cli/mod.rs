@@ -3,7 +3,12 @@
 pub mod annotate;
 pub mod ask;
 pub mod backend;
+pub mod chart;
+pub mod dataset;
 pub mod demo;
+pub mod eval;
+#[cfg(feature = "mock")]
+pub mod knowno_mock;
 
 use std::process::ExitCode;
 
