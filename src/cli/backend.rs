@@ -23,11 +23,27 @@ pub const COMPILED_IN: &[&str] = &[
     "mock",
 ];
 
+/// The compiled-in backends as a comma-separated list (`none` when there are none).
+fn compiled_in() -> String {
+    if COMPILED_IN.is_empty() {
+        "none".to_owned()
+    } else {
+        COMPILED_IN.join(", ")
+    }
+}
+
+fn backend_help() -> String {
+    format!(
+        "The backend that runs the model; compiled in: {}",
+        compiled_in()
+    )
+}
+
 /// Which backend answers, and its options (flatten this into a subcommand's arguments).
 #[derive(Debug, Clone, clap::Args)]
 pub struct BackendArgs {
-    /// The backend that runs the model (see the list of compiled-in backends in errors and docs).
-    #[arg(long, value_name = "NAME", default_value = "mock")]
+    /// The backend that runs the model (the help lists the compiled-in ones).
+    #[arg(long, value_name = "NAME", default_value = "mock", help = backend_help())]
     pub backend: String,
 
     /// mock: the scene annotation (JSON) the oracle answers from; default: the image's sidecar
@@ -59,11 +75,7 @@ impl BackendArgs {
             "mock" => mock::build(self, scene),
             other => Err(CliError::refused(anyhow::anyhow!(
                 "unknown backend `{other}`; compiled in: {}",
-                if COMPILED_IN.is_empty() {
-                    "none".to_owned()
-                } else {
-                    COMPILED_IN.join(", ")
-                }
+                compiled_in()
             ))),
         }
     }

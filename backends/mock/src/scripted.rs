@@ -109,3 +109,24 @@ impl MockModel<ScriptedPolicy> {
         MockModel::new(ScriptedPolicy::new(replies))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn replies_in_order_and_records_what_it_saw() {
+        let policy = ScriptedPolicy::new(["one"]);
+        policy.push(IntendedReply::new("two"));
+        assert_eq!(policy.remaining(), 2);
+        let first = policy
+            .reply(&[Message::user("a"), Message::user("b")])
+            .unwrap();
+        let second = policy.reply(&[]).unwrap();
+        assert_eq!((first.text.as_str(), second.text.as_str()), ("one", "two"));
+        assert_eq!(policy.seen(), ["b", ""]);
+        let err = policy.reply(&[Message::user("c")]).unwrap_err();
+        assert!(matches!(err, Error::Model { .. }), "{err}");
+        assert!(err.to_string().contains("request 3"), "{err}");
+    }
+}
