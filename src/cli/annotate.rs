@@ -36,14 +36,17 @@ pub fn annotate(image: &RgbImage, marks: &[Mark]) -> RgbImage {
         for point in &mark.points {
             let (x, y) = (point.x.round() as i64, point.y.round() as i64);
             draw_marker(&mut out, x, y, 5 * scale, colour);
-            draw_label(
-                &mut out,
-                x + 8 * scale,
-                y - 4 * scale,
-                &mark.label,
-                scale,
-                colour,
-            );
+            // The label goes right of the marker, or left of it when it would leave the image.
+            let width = mark.label.chars().count() as i64 * 8 * scale;
+            let right = x + 8 * scale;
+            let lx = if right + width > i64::from(image.width()) {
+                (x - 8 * scale - width).max(0)
+            } else {
+                right
+            };
+            let bottom = (i64::from(image.height()) - 9 * scale).max(scale);
+            let ly = (y - 4 * scale).clamp(scale, bottom);
+            draw_label(&mut out, lx, ly, &mark.label, scale, colour);
         }
     }
     out
@@ -140,6 +143,22 @@ mod tests {
             &Rgb([128, 128, 128]),
             "far pixels untouched"
         );
+    }
+
+    #[test]
+    fn labels_near_the_right_edge_go_left_of_the_marker() {
+        let image = RgbImage::from_pixel(100, 60, Rgb([128, 128, 128]));
+        let marks = [Mark {
+            label: "AAAA".into(),
+            points: vec![Point::new(90.0, 30.0)],
+        }];
+        let out = annotate(&image, &marks);
+        let label_pixels = |xs: std::ops::Range<u32>| {
+            xs.flat_map(|x| (26..34).map(move |y| (x, y)))
+                .filter(|&(x, y)| out.get_pixel(x, y) == &Rgb(PALETTE[0]))
+                .count()
+        };
+        assert!(label_pixels(50..82) > 10, "label drawn left of the marker");
     }
 
     #[test]
