@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
 use ambres_core::decoding::Constraint;
-use ambres_core::model::{Capabilities, ChatReply, ChatRequest, Content, Vlm};
+use ambres_core::model::{Capabilities, ChatReply, ChatRequest, Content, FinishReason, Vlm};
 use ambres_core::{Error, Result};
 use async_trait::async_trait;
 use bytes::Bytes;
@@ -33,8 +33,8 @@ struct Resolved {
 ///
 /// Every request is sent with the server's form of constrained output and every reply is validated against
 /// the constraint before it is returned (a server that ignores it yields `Error::SchemaViolation` with the
-/// raw text). Requests are limited to `max_concurrent` in flight, retried per the [`RetryPolicy`]
-/// (crate::RetryPolicy), and cancelled when their future is dropped (the connection is closed, the slot
+/// raw text). Requests are limited to `max_concurrent` in flight, retried per the
+/// [`RetryPolicy`](crate::RetryPolicy), and cancelled when their future is dropped (the connection is closed, the slot
 /// freed). Cheap to share: hold it in an `Arc`.
 pub struct HttpVlm {
     http: reqwest::Client,
@@ -50,6 +50,7 @@ pub struct HttpVlm {
     images: ImageCache,
     image_downscale: u32,
     image_encoding: ImageEncoding,
+    image_input: bool,
     connect_timeout: Duration,
     timeout: Duration,
     probe_timeout: Duration,
@@ -135,6 +136,7 @@ impl HttpVlm {
             images: ImageCache::default(),
             image_downscale: b.image_downscale,
             image_encoding: b.image_encoding,
+            image_input: b.image_input,
             connect_timeout: b.connect_timeout,
             timeout: b.timeout,
             probe_timeout: b.probe_timeout,
@@ -399,12 +401,12 @@ impl Vlm for HttpVlm {
         }
     }
 
-    /// Images, log-probabilities and JSON Schemas always; regexes only on vLLM (a kind still to be detected
+    /// Log-probabilities and JSON Schemas always, images unless configured off; regexes only on vLLM (a kind still to be detected
     /// counts as not enforcing them until [`HttpVlm::detect`] has run).
     fn capabilities(&self) -> Capabilities {
         let kind = self.resolved.get().map(|r| r.kind).or(self.kind);
         Capabilities::default()
-            .with_images(true)
+            .with_images(self.image_input)
             .with_logprobs(true)
             .with_json_schema(true)
             .with_regex(kind.is_some_and(ServerKind::enforces_regex))
@@ -418,6 +420,11 @@ impl Vlm for HttpVlm {
         }
         if request.messages.is_empty() {
             return Err(Error::config("a chat request needs at least one message"));
+        }
+        if !self.image_input && request.has_images() {
+            return Err(Error::unsupported(
+                "images: this server's model is configured as text-only (with_image_input(false))",
+            ));
         }
         let checker = match &request.constraint {
             Some(constraint) => Some(self.checkers.get(constraint)?),
@@ -452,12 +459,17 @@ impl Vlm for HttpVlm {
         .map_err(|f| f.into_error(attempts))?;
         let finish = match parsed.finish {
             WireFinish::Done(finish) => finish,
-            WireFinish::Length => {
-                return Err(Error::Truncated {
-                    max_tokens: request.max_tokens,
-                    partial: parsed.text,
-                });
-            }
+            // As in core's local loop: hitting the limit is an error only when it left a constrained
+            // reply incomplete; an unconstrained reply (e.g. KnowNo's one-token answer) ends with `Length`.
+            WireFinish::Length => match &checker {
+                Some(checker) if checker.check(&parsed.text).is_err() => {
+                    return Err(Error::Truncated {
+                        max_tokens: request.max_tokens,
+                        partial: parsed.text,
+                    });
+                }
+                _ => FinishReason::Length,
+            },
             WireFinish::Other(reason) => {
                 return Err(Failure::new(
                     FailureKind::Refused,

@@ -20,6 +20,9 @@ pub const ENV_API_KEY: &str = "AMBRES_HTTP_API_KEY";
 pub const ENV_MODEL: &str = "AMBRES_HTTP_MODEL";
 /// Optional: `auto` (default), `openai`, `vllm`, `vllm-legacy`, `llama-server` or `ollama`.
 pub const ENV_SERVER_KIND: &str = "AMBRES_HTTP_SERVER_KIND";
+/// Optional: divide each image side by this factor before sending (default 1; the AmbRes reference
+/// feeds Molmo images reduced 4×).
+pub const ENV_IMAGE_DOWNSCALE: &str = "AMBRES_HTTP_IMAGE_DOWNSCALE";
 
 /// An API key. Its `Debug` never shows it, and this crate never logs it nor puts it in an error.
 #[derive(Clone, PartialEq, Eq)]
@@ -56,6 +59,7 @@ pub struct HttpVlmBuilder {
     pub(crate) max_concurrent: usize,
     pub(crate) image_downscale: u32,
     pub(crate) image_encoding: ImageEncoding,
+    pub(crate) image_input: bool,
     pub(crate) jitter_seed: u64,
 }
 
@@ -73,6 +77,7 @@ impl Default for HttpVlmBuilder {
             max_concurrent: 16,
             image_downscale: 1,
             image_encoding: ImageEncoding::Png,
+            image_input: true,
             jitter_seed: std::process::id().into(),
         }
     }
@@ -84,8 +89,8 @@ impl HttpVlmBuilder {
         HttpVlmBuilder::default()
     }
 
-    /// A builder filled from [`ENV_BASE_URL`], [`ENV_API_KEY`], [`ENV_MODEL`] and [`ENV_SERVER_KIND`]
-    /// (empty values count as unset); setters called afterwards override them.
+    /// A builder filled from [`ENV_BASE_URL`], [`ENV_API_KEY`], [`ENV_MODEL`], [`ENV_SERVER_KIND`] and
+    /// [`ENV_IMAGE_DOWNSCALE`] (empty values count as unset); setters called afterwards override them.
     pub fn from_env() -> Result<Self> {
         HttpVlmBuilder::from_lookup(|name| std::env::var(name).ok())
     }
@@ -93,13 +98,22 @@ impl HttpVlmBuilder {
     /// Like [`HttpVlmBuilder::from_env`], reading variables through `lookup`.
     pub fn from_lookup(lookup: impl Fn(&str) -> Option<String>) -> Result<Self> {
         let get = |name: &str| lookup(name).filter(|v| !v.trim().is_empty());
-        let mut builder = HttpVlmBuilder::default();
-        builder.base_url = get(ENV_BASE_URL);
-        builder.api_key = get(ENV_API_KEY).map(|k| ApiKey::new(k.trim()));
-        builder.model = get(ENV_MODEL);
+        let mut builder = HttpVlmBuilder {
+            base_url: get(ENV_BASE_URL),
+            api_key: get(ENV_API_KEY).map(|k| ApiKey::new(k.trim())),
+            model: get(ENV_MODEL),
+            ..HttpVlmBuilder::default()
+        };
         if let Some(kind) = get(ENV_SERVER_KIND) {
             builder.server_kind = ServerKind::parse_setting(&kind)
                 .map_err(|e| Error::config(format!("{ENV_SERVER_KIND}: {e}")))?;
+        }
+        if let Some(factor) = get(ENV_IMAGE_DOWNSCALE) {
+            builder.image_downscale = factor.trim().parse().map_err(|_| {
+                Error::config(format!(
+                    "{ENV_IMAGE_DOWNSCALE} must be a whole number like 4, not {factor:?}"
+                ))
+            })?;
         }
         Ok(builder)
     }
@@ -167,6 +181,14 @@ impl HttpVlmBuilder {
     /// How images are encoded (default PNG).
     pub fn with_image_encoding(mut self, encoding: ImageEncoding) -> Self {
         self.image_encoding = encoding;
+        self
+    }
+
+    /// Whether the served model takes images (default true). Set false for a text-only model: capabilities
+    /// then say so (the roles can leave images out) and a request with images is `Error::Unsupported`
+    /// before anything is sent.
+    pub fn with_image_input(mut self, yes: bool) -> Self {
+        self.image_input = yes;
         self
     }
 
@@ -309,8 +331,10 @@ mod tests {
             (ENV_API_KEY, " sk-123 "),
             (ENV_MODEL, "allenai/Molmo-7B-D-0924"),
             (ENV_SERVER_KIND, "vllm"),
+            (ENV_IMAGE_DOWNSCALE, "4"),
         ]))
         .unwrap();
+        assert_eq!(b.image_downscale, 4);
         assert_eq!(b.base_url.as_deref(), Some("http://gpu:8000/v1"));
         assert_eq!(b.api_key, Some(ApiKey::new("sk-123")));
         assert_eq!(b.model.as_deref(), Some("allenai/Molmo-7B-D-0924"));
@@ -321,6 +345,9 @@ mod tests {
         assert!(empty.api_key.is_none() && empty.base_url.is_none() && empty.server_kind.is_none());
         let bad = HttpVlmBuilder::from_lookup(lookup(&[(ENV_SERVER_KIND, "tgi")])).unwrap_err();
         assert!(bad.to_string().contains(ENV_SERVER_KIND), "{bad}");
+        let bad =
+            HttpVlmBuilder::from_lookup(lookup(&[(ENV_IMAGE_DOWNSCALE, "quarter")])).unwrap_err();
+        assert!(bad.to_string().contains(ENV_IMAGE_DOWNSCALE), "{bad}");
     }
 
     #[test]

@@ -27,7 +27,8 @@
 //! sent), detects the server kind once when not configured ([`server`] documents the probes), encodes the
 //! images once per observation (PNG or JPEG, optionally downscaled), sends the server's form of constrained
 //! output, retries 408/429/5xx and dropped connections with jittered backoff ([`RetryPolicy`]), maps
-//! `finish_reason: length` to `Error::Truncated`, and validates the text against the constraint
+//! `finish_reason: length` on an incomplete constrained reply to `Error::Truncated` (unconstrained, it is
+//! `FinishReason::Length`, as in core's local loop), and validates the text against the constraint
 //! (`Error::SchemaViolation` with the raw text when the server did not honour it). Transport and HTTP
 //! failures are `Error::Remote` whose source is a [`RemoteFailure`] with a [`FailureKind`] (see
 //! [`failure_kind`]). The API key never appears in logs, errors or `Debug` output.
@@ -43,7 +44,10 @@ mod validate;
 mod wire;
 
 pub use client::HttpVlm;
-pub use config::{ApiKey, ENV_API_KEY, ENV_BASE_URL, ENV_MODEL, ENV_SERVER_KIND, HttpVlmBuilder};
+pub use config::{
+    ApiKey, ENV_API_KEY, ENV_BASE_URL, ENV_IMAGE_DOWNSCALE, ENV_MODEL, ENV_SERVER_KIND,
+    HttpVlmBuilder,
+};
 pub use failure::{FailureKind, RemoteFailure, attempts, failure_kind};
 pub use images::ImageEncoding;
 pub use retry::RetryPolicy;

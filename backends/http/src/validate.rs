@@ -5,7 +5,6 @@
 //! (regex-automata, anchored both ends). Compiled checkers are cached per client, so the cost per reply
 //! is one parse and one walk.
 
-use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use ambres_core::decoding::Constraint;
@@ -55,6 +54,9 @@ impl Checker {
             Checker::Json(validator) => {
                 let value: serde_json::Value = serde_json::from_str(text)
                     .map_err(|e| violation(format!("the reply is not JSON ({e})")))?;
+                if validator.is_valid(&value) {
+                    return Ok(());
+                }
                 let problems: Vec<String> = validator
                     .iter_errors(&value)
                     .take(3)
@@ -83,37 +85,29 @@ impl Checker {
     }
 }
 
-/// Compiled checkers of one client, keyed by the constraint's text.
+/// Compiled checkers of one client, found by comparing constraints (no hashing or serialising per
+/// request: a client sees a handful of distinct schemas, and comparing equal small values is fast).
 #[derive(Debug, Default)]
 pub(crate) struct CheckerCache {
-    compiled: Mutex<HashMap<(bool, String), Checker>>,
+    compiled: Mutex<Vec<(Constraint, Checker)>>,
 }
 
 impl CheckerCache {
     /// The checker of `constraint`, compiled on first use.
     pub(crate) fn get(&self, constraint: &Constraint) -> Result<Checker> {
-        let key = match constraint {
-            Constraint::JsonSchema(schema) => (true, schema.to_string()),
-            Constraint::Regex(pattern) => (false, pattern.clone()),
-            other => {
-                return Err(Error::unsupported(format!(
-                    "constraint {other:?} on an HTTP backend"
-                )));
-            }
-        };
-        if let Some(found) = self.lock().get(&key) {
+        if let Some((_, found)) = self.lock().iter().find(|(c, _)| c == constraint) {
             return Ok(found.clone());
         }
         let checker = Checker::compile(constraint)?;
-        let mut map = self.lock();
-        if map.len() >= MAX_CACHED {
-            map.clear();
+        let mut cached = self.lock();
+        if cached.len() >= MAX_CACHED {
+            cached.clear();
         }
-        map.insert(key, checker.clone());
+        cached.push((constraint.clone(), checker.clone()));
         Ok(checker)
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<(bool, String), Checker>> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<(Constraint, Checker)>> {
         self.compiled
             .lock()
             .unwrap_or_else(|poisoned| poisoned.into_inner())

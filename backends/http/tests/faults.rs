@@ -235,9 +235,10 @@ async fn regex_constraints_are_sent_to_vllm_and_checked() {
         .build()
         .unwrap();
     assert!(vlm.capabilities().regex);
-    let pattern = r#"<point x="[0-9]+(\.[0-9])?" y="[0-9]+(\.[0-9])?" alt="[^"]*">[^<]*</point>"#;
+    // Core's constraint for Molmo's point syntax.
+    let pattern = ambres_core::pointing::point_regex();
     let request = ChatRequest::new(vec![Message::user("Find the cup.")])
-        .with_constraint(Constraint::Regex(pattern.into()));
+        .with_constraint(ambres_core::pointing::point_constraint());
     let reply = bounded(vlm.chat(request.clone())).await.unwrap();
     assert_eq!(reply.text, point);
     assert_eq!(
@@ -261,7 +262,7 @@ async fn regex_constraints_are_sent_to_vllm_and_checked() {
 }
 
 #[tokio::test]
-async fn finish_reason_length_is_truncated_with_the_partial_text() {
+async fn finish_reason_length_truncates_an_incomplete_constrained_reply() {
     let server = FaultServer::start(Step::Reply(Canned::completion_with(
         r#"{"task_objects":["blo"#,
         "length",
@@ -278,6 +279,22 @@ async fn finish_reason_length_is_truncated_with_the_partial_text() {
         }
         other => panic!("expected Truncated, got {other:?}"),
     }
+    // Unconstrained, the limit is a normal end (KnowNo asks for exactly one token).
+    server.plan([Step::Reply(Canned::completion_with("B", "length"))]);
+    let one_token =
+        ChatRequest::new(vec![Message::user("Answer with a letter.")]).with_max_tokens(1);
+    let reply = bounded(vlm.chat(one_token)).await.unwrap();
+    assert_eq!(
+        (reply.text.as_str(), reply.finish),
+        ("B", FinishReason::Length)
+    );
+    // Constrained and complete at the limit: kept, marked `Length`.
+    server.plan([Step::Reply(Canned::completion_with(
+        r#"{"task_objects":[]}"#,
+        "length",
+    ))]);
+    let reply = bounded(vlm.chat(turn1())).await.unwrap();
+    assert_eq!(reply.finish, FinishReason::Length);
 }
 
 #[tokio::test]

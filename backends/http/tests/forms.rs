@@ -187,6 +187,26 @@ async fn an_invalid_schema_fails_before_anything_is_sent() {
     assert_eq!(server.chat_hits(), 0);
 }
 
+#[tokio::test]
+async fn a_text_only_model_refuses_images_up_front() {
+    let server = ok_server().await;
+    let vlm = HttpVlm::builder()
+        .with_base_url(server.base_url())
+        .with_model("m")
+        .with_server_kind(Some(ServerKind::LlamaServer))
+        .with_image_input(false)
+        .build()
+        .unwrap();
+    assert!(!vlm.capabilities().images);
+    let err = bounded(vlm.chat(turn1(scene(4, 4)))).await.unwrap_err();
+    assert!(matches!(err, Error::Unsupported { .. }), "{err:?}");
+    assert_eq!(server.chat_hits(), 0);
+    let text = ChatRequest::new(vec![Message::user("TASK DESCRIPTION: Pick up the cube.")])
+        .with_constraint(Constraint::JsonSchema(schema()));
+    bounded(vlm.chat(text)).await.unwrap();
+    assert_eq!(server.chat_hits(), 1);
+}
+
 /// A client with nothing configured but the URL.
 fn auto(server: &FaultServer) -> HttpVlm {
     HttpVlm::builder()
