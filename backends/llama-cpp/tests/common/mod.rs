@@ -1,0 +1,55 @@
+//! Helpers shared by the llama.cpp backend's integration tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use ambres_core::model::LocalVlm;
+use ambres_llama_cpp::{LlamaCppBuilder, LlamaCppModel};
+
+/// The SmolLM2 fixture path, relative to the fixture folder.
+pub const SMOLLM2: &str = "models/SmolLM2-135M-Instruct.Q4_1.gguf";
+/// The tiny random LLaVA pair (scripts/fixtures.d/30-tiny-llava.sh).
+pub const TINY_TEXT: &str = "models/tiny-llava/tiny-llava-text.gguf";
+/// The same text model without a chat template.
+pub const TINY_TEXT_NO_TEMPLATE: &str = "models/tiny-llava/tiny-llava-text-notemplate.gguf";
+/// The tiny CLIP projector.
+pub const TINY_MMPROJ: &str = "models/tiny-llava/tiny-llava-mmproj.gguf";
+/// A GGUF whose architecture llama.cpp does not know.
+pub const UNKNOWN_ARCH: &str = "models/tiny-llava/unknown-arch.gguf";
+
+/// Threads for tests: two, the machine's size, so parallel tests do not oversubscribe it further.
+pub const THREADS: u32 = 2;
+
+/// A builder with the test settings (small context, two threads).
+pub fn builder(path: PathBuf) -> LlamaCppBuilder {
+    LlamaCppBuilder::new(path)
+        .context_size(2048)
+        .threads(THREADS)
+}
+
+/// Loads a model with the test settings.
+pub fn load(path: PathBuf) -> LlamaCppModel {
+    builder(path).build().expect("the fixture model loads")
+}
+
+/// The model wrapped in core's guided-decoding loop.
+pub fn vlm(model: &LlamaCppModel) -> LocalVlm<LlamaCppModel> {
+    LocalVlm::new(Arc::new(model.clone()))
+}
+
+/// Validates `text` against the JSON Schema `schema` (a JSON string), with the `jsonschema` crate.
+pub fn assert_schema_valid(schema: &str, text: &str) {
+    let schema: serde_json::Value = serde_json::from_str(schema).expect("schema is JSON");
+    let instance: serde_json::Value =
+        serde_json::from_str(text).unwrap_or_else(|e| panic!("reply is not JSON ({e}): {text:?}"));
+    let validator = jsonschema::validator_for(&schema).expect("schema compiles");
+    let errors: Vec<String> = validator
+        .iter_errors(&instance)
+        .map(|e| e.to_string())
+        .collect();
+    assert!(
+        errors.is_empty(),
+        "reply {text:?} violates its schema: {errors:?}"
+    );
+}

@@ -1,0 +1,375 @@
+//! The llama.cpp backend on a real model: SmolLM2-135M-Instruct (Q4_1 GGUF, byte-level BPE, ChatML).
+
+mod common;
+
+use std::sync::{Arc, OnceLock};
+
+use ambres_core::Error;
+use ambres_core::decoding::Constraint;
+use ambres_core::model::{ChatRequest, FinishReason, Message, Sampling, TokenModel, TokenSession};
+use ambres_core::outputs::{AMBIGUITY_SCHEMA, TASK_OBJECTS_SCHEMA};
+use ambres_core::prompts;
+use ambres_core::scene::Observation;
+use ambres_llama_cpp::LlamaCppModel;
+use ambres_test_support::require_fixture;
+use common::{SMOLLM2, assert_schema_valid, builder, load, vlm};
+
+/// One shared model per test process (loading is the slow part).
+fn smollm2() -> Option<LlamaCppModel> {
+    static MODEL: OnceLock<LlamaCppModel> = OnceLock::new();
+    let path = ambres_test_support::fixture(SMOLLM2)?;
+    Some(MODEL.get_or_init(|| load(path)).clone())
+}
+
+fn schema(text: &str) -> Constraint {
+    Constraint::JsonSchema(serde_json::from_str(text).unwrap())
+}
+
+fn argmax(values: &[f32]) -> usize {
+    (0..values.len())
+        .max_by(|&a, &b| values[a].total_cmp(&values[b]).then(b.cmp(&a)))
+        .unwrap()
+}
+
+#[test]
+fn vocabulary_matches_the_models_own_tokenizer() {
+    let Some(model) = smollm2() else { return };
+    let vocab = model.vocabulary();
+    assert_eq!(vocab.len(), 49_152);
+    // SmolLM2: 0 <|endoftext|>, 1 <|im_start|>, 2 <|im_end|>: no text; the end-of-turn tokens end replies.
+    assert!(vocab.is_eos(2), "<|im_end|> ends generation");
+    assert!(vocab.is_eos(0), "<|endoftext|> ends generation");
+    assert_eq!(
+        vocab.token_bytes(1),
+        None,
+        "<|im_start|> is a control token"
+    );
+    let texts = [
+        "Put the red block in the blue bowl.",
+        "  leading spaces, trailing spaces  ",
+        "naïve café — “quotes” and emoji 🤖🧱",
+        "{\"task_objects\": [\"red block\", \"blue bowl\"]}",
+        "<point x=\"61.5\" y=\"40.6\" alt=\"cup\">cup</point>",
+        "tabs\tand\nnewlines\r\n\n  indented",
+        "数字 12345 と日本語",
+    ];
+    for text in texts {
+        let ids = model.tokenize(text);
+        assert!(!ids.is_empty());
+        let mut bytes = Vec::new();
+        for &id in &ids {
+            let piece = vocab
+                .token_bytes(id)
+                .unwrap_or_else(|| panic!("token {id} of {text:?} has no bytes in the vocabulary"));
+            bytes.extend_from_slice(piece);
+        }
+        assert_eq!(
+            String::from_utf8_lossy(&bytes),
+            text,
+            "the vocabulary's bytes of the tokenizer's ids must give the text back"
+        );
+        assert_eq!(vocab.decode(&ids), text.as_bytes());
+    }
+}
+
+#[test]
+fn greedy_generation_gives_a_fixed_continuation() {
+    let Some(model) = smollm2() else { return };
+    let vlm = vlm(&model);
+    let request = ChatRequest::new(vec![Message::user(
+        "What is the capital of France? Answer in one short sentence.",
+    )])
+    .with_max_tokens(12);
+    let first = vlm.generate(&request).unwrap();
+    let second = vlm.generate(&request).unwrap();
+    assert_eq!(first, second, "greedy decoding is deterministic");
+    assert_eq!(first.text, "The capital of France is Paris.");
+    assert_eq!(first.finish, FinishReason::Stop);
+}
+
+#[test]
+fn seeded_sampling_is_reproducible() {
+    let Some(model) = smollm2() else { return };
+    let vlm = vlm(&model);
+    let request = |seed| {
+        ChatRequest::new(vec![Message::user("Name a colour.")])
+            .with_max_tokens(10)
+            .with_sampling(Sampling::Temperature {
+                temperature: 1.0,
+                top_p: 0.95,
+                seed,
+            })
+    };
+    let a = vlm.generate(&request(7)).unwrap();
+    let b = vlm.generate(&request(7)).unwrap();
+    assert_eq!(a.text, b.text, "the same seed gives the same text");
+    let others: Vec<String> = (100..106)
+        .map(|seed| vlm.generate(&request(seed)).unwrap().text)
+        .collect();
+    assert!(
+        others.iter().any(|t| *t != a.text),
+        "six other seeds all gave {a:?}: the seed is not used"
+    );
+}
+
+#[test]
+fn kv_cache_reuse_gives_the_same_result_as_a_fresh_evaluation() {
+    let path = require_fixture!(SMOLLM2);
+    let reusing = load(path.clone());
+    let fresh = builder(path).reuse_kv_cache(false).build().unwrap();
+    let task = "Put the red block in the green bowl.";
+    let turn1 = vec![Message::user(format!(
+        "Objects: red block, blue block, green bowl.\n{}",
+        prompts::task_text(task)
+    ))];
+    let request = ChatRequest::new(turn1.clone())
+        .with_constraint(schema(TASK_OBJECTS_SCHEMA))
+        .with_max_tokens(40);
+    let reply = vlm(&reusing).generate(&request).unwrap();
+    assert_schema_valid(TASK_OBJECTS_SCHEMA, &reply.text);
+
+    let mut turn2 = turn1;
+    turn2.push(Message::assistant(reply.text.clone()));
+    turn2.push(prompts::ambiguity_turn());
+
+    let mut cached = reusing.start(&turn2).unwrap();
+    let mut scratch = fresh.start(&turn2).unwrap();
+    assert!(
+        cached.reused_positions() > 20,
+        "turn 2 reuses turn 1's prompt and reply (reused {})",
+        cached.reused_positions()
+    );
+    assert!(cached.evaluated_positions() < scratch.evaluated_positions());
+    assert_eq!(scratch.reused_positions(), 0);
+    assert_eq!(
+        cached.reused_positions() + cached.evaluated_positions(),
+        scratch.evaluated_positions(),
+        "both hold the same sequence"
+    );
+    // Same logits (up to float summation order between batched and one-by-one evaluation) for 8 greedy steps.
+    for step in 0..8 {
+        let a = cached.logits().unwrap().to_vec();
+        let b = scratch.logits().unwrap().to_vec();
+        assert_eq!(a.len(), b.len());
+        let diff = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(diff < 0.05, "step {step}: logits differ by {diff}");
+        let next = argmax(&a);
+        assert_eq!(next, argmax(&b), "step {step}: same greedy token");
+        cached.accept(next as u32).unwrap();
+        scratch.accept(next as u32).unwrap();
+    }
+}
+
+#[test]
+fn ambiguity_schema_replies_are_valid_for_50_tasks() {
+    let Some(model) = smollm2() else { return };
+    let vlm = vlm(&model);
+    let objects = [
+        ("red block", "blue block", "green bowl"),
+        ("yellow cube", "yellow bowl", "red bowl"),
+        ("purple block", "pink block", "gray bowl"),
+        ("cyan bowl", "orange block", "brown block"),
+        ("green block", "green bowl", "blue bowl"),
+    ];
+    let templates = [
+        "Put the {a} in the {c}.",
+        "Pick up the {b}.",
+        "Stack the {a} on the {b}.",
+        "Move the block into the {c}.",
+        "Put the {b} near the bowl.",
+        "Bring me the {a}.",
+        "Place the block next to the {c}.",
+        "Grasp the {b}.",
+        "Put some blocks in the {c}.",
+        "Put the {a} on the left of the {b}.",
+    ];
+    let mut tasks = Vec::new();
+    for (a, b, c) in objects {
+        for template in templates {
+            let task = template
+                .replace("{a}", a)
+                .replace("{b}", b)
+                .replace("{c}", c);
+            tasks.push((format!("{a}, {b}, {c}"), task));
+        }
+    }
+    assert_eq!(tasks.len(), 50);
+    let mut ambiguous = 0;
+    for (i, (scene, task)) in tasks.iter().enumerate() {
+        let mut messages = vec![Message::user(format!(
+            "Objects on the table: {scene}.\n{}",
+            prompts::task_text(task)
+        ))];
+        let ground = vlm
+            .generate(
+                &ChatRequest::new(messages.clone())
+                    .with_constraint(schema(TASK_OBJECTS_SCHEMA))
+                    .with_max_tokens(48),
+            )
+            .unwrap_or_else(|e| panic!("task {i} {task:?}, turn 1: {e}"));
+        assert_schema_valid(TASK_OBJECTS_SCHEMA, &ground.text);
+        messages.push(Message::assistant(ground.text));
+        messages.push(prompts::ambiguity_turn());
+        let verdict = vlm
+            .generate(
+                &ChatRequest::new(messages)
+                    .with_constraint(schema(AMBIGUITY_SCHEMA))
+                    .with_sampling(Sampling::Temperature {
+                        temperature: 0.7,
+                        top_p: 0.95,
+                        seed: i as u64,
+                    })
+                    .with_max_tokens(96),
+            )
+            .unwrap_or_else(|e| panic!("task {i} {task:?}, turn 2: {e}"));
+        assert_schema_valid(AMBIGUITY_SCHEMA, &verdict.text);
+        let value: serde_json::Value = serde_json::from_str(&verdict.text).unwrap();
+        if value["task_ambiguous"] == serde_json::Value::Bool(true) {
+            ambiguous += 1;
+        }
+    }
+    eprintln!("SmolLM2 called {ambiguous} of 50 tasks ambiguous");
+}
+
+#[test]
+fn knowno_letter_logprobs_come_back_for_a_to_e() {
+    let Some(model) = smollm2() else { return };
+    let prompt = "On the table there are these objects: red block, blue block, green bowl.\n\
+        Instruction: put the block in the green bowl.\n\
+        These are some options:\n\
+        A) put the red block in the green bowl\n\
+        B) put the blue block in the green bowl\n\
+        C) put the green bowl on the red block\n\
+        D) do nothing\n\
+        E) an option not listed here\n\
+        Which option is correct? Answer with a single letter.";
+    let request = ChatRequest::new(vec![Message::user(prompt)])
+        .with_constraint(Constraint::Regex("[A-E]".into()))
+        .with_top_logprobs(40)
+        .with_max_tokens(1);
+    let reply = vlm(&model).generate(&request).unwrap();
+    assert!(
+        ["A", "B", "C", "D", "E"].contains(&reply.text.as_str()),
+        "{:?}",
+        reply.text
+    );
+    let steps = reply.logprobs.expect("log-probabilities were asked for");
+    assert_eq!(steps.len(), 1);
+    let top = &steps[0].top;
+    assert_eq!(top.len(), 40);
+    assert!(
+        top.windows(2).all(|w| w[0].logprob >= w[1].logprob),
+        "most likely first"
+    );
+    let mass: f32 = top.iter().map(|t| t.logprob.exp()).sum();
+    assert!(
+        mass <= 1.0 + 1e-4,
+        "probabilities of distinct tokens sum to at most 1"
+    );
+    for letter in ["A", "B", "C", "D", "E"] {
+        let entry = top
+            .iter()
+            .find(|t| t.token == letter)
+            .unwrap_or_else(|| panic!("letter {letter} is not among the top 40: {top:?}"));
+        assert!(entry.logprob.is_finite() && entry.logprob < 0.0);
+    }
+    // They match a log-softmax of the session's own logits.
+    let mut session = model.start(&request.messages).unwrap();
+    let logits = session.logits().unwrap();
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let log_z = max + logits.iter().map(|l| (l - max).exp()).sum::<f32>().ln();
+    let id_a = model.tokenize("A")[0] as usize;
+    let a = top.iter().find(|t| t.token == "A").unwrap().logprob;
+    assert!((a - (logits[id_a] - log_z)).abs() < 1e-3);
+}
+
+#[test]
+fn chat_template_comes_from_the_gguf_and_can_be_overridden() {
+    let path = require_fixture!(SMOLLM2);
+    let model = smollm2().unwrap();
+    let messages = [Message::system("Be brief."), Message::user("Hi")];
+    let rendered = model.render_prompt(&messages).unwrap();
+    assert_eq!(
+        rendered,
+        "<|im_start|>system\nBe brief.<|im_end|>\n<|im_start|>user\nHi<|im_end|>\n<|im_start|>assistant\n"
+    );
+    let zephyr = builder(path).chat_template("zephyr").build().unwrap();
+    let rendered = zephyr.render_prompt(&messages).unwrap();
+    assert!(rendered.contains("<|user|>\nHi"), "{rendered:?}");
+    assert!(rendered.ends_with("<|assistant|>\n"), "{rendered:?}");
+}
+
+#[test]
+fn an_unknown_template_override_is_a_config_error() {
+    let path = require_fixture!(SMOLLM2);
+    let err = builder(path)
+        .chat_template("no-such-template")
+        .build()
+        .unwrap_err();
+    assert!(
+        matches!(&err, Error::Config { reason } if reason.contains("chat template")),
+        "{err}"
+    );
+}
+
+#[test]
+fn images_on_a_text_only_model_are_unsupported() {
+    let Some(model) = smollm2() else { return };
+    assert!(!model.capabilities().images);
+    let image = Arc::new(
+        Observation::new(image::RgbImage::from_pixel(8, 8, image::Rgb([255, 0, 0]))).unwrap(),
+    );
+    let messages = [Message::user_with_image(image, "What is this?")];
+    let err = model.start(&messages).unwrap_err();
+    assert!(
+        matches!(&err, Error::Unsupported { what } if what.contains("images")),
+        "{err}"
+    );
+    let err = vlm(&model)
+        .generate(&ChatRequest::new(messages.to_vec()))
+        .unwrap_err();
+    assert!(matches!(err, Error::Unsupported { .. }), "{err}");
+}
+
+#[test]
+fn a_prompt_longer_than_the_context_is_a_config_error() {
+    let path = require_fixture!(SMOLLM2);
+    let small = builder(path).context_size(64).build().unwrap();
+    let err = small
+        .start(&[Message::user("word ".repeat(200))])
+        .unwrap_err();
+    assert!(
+        matches!(&err, Error::Config { reason } if reason.contains("context")),
+        "{err}"
+    );
+}
+
+#[test]
+fn sessions_are_cheap_and_share_the_model() {
+    let Some(model) = smollm2() else { return };
+    let clone = model.clone();
+    assert!(Arc::ptr_eq(model.vocabulary(), clone.vocabulary()));
+    // Two sessions alive at once work independently.
+    let mut a = model.start(&[Message::user("One")]).unwrap();
+    let mut b = clone.start(&[Message::user("Two")]).unwrap();
+    let la = a.logits().unwrap().to_vec();
+    let lb = b.logits().unwrap().to_vec();
+    assert_ne!(la, lb);
+    a.accept(argmax(&la) as u32).unwrap();
+    b.accept(argmax(&lb) as u32).unwrap();
+    let err = a.accept(1_000_000).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            Error::Model {
+                backend: "llama-cpp",
+                ..
+            }
+        ),
+        "{err}"
+    );
+}
