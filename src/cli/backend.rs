@@ -21,6 +21,8 @@ pub fn sidecar(image: &Path) -> PathBuf {
 pub const COMPILED_IN: &[&str] = &[
     #[cfg(feature = "mock")]
     "mock",
+    #[cfg(feature = "llama-cpp")]
+    "llama-cpp",
 ];
 
 /// The compiled-in backends as a comma-separated list (`none` when there are none).
@@ -51,6 +53,26 @@ pub struct BackendArgs {
     #[cfg(feature = "mock")]
     #[arg(long, value_name = "FILE")]
     pub annotation: Option<PathBuf>,
+
+    /// llama-cpp: the GGUF language model to run.
+    #[cfg(feature = "llama-cpp")]
+    #[arg(long, value_name = "GGUF")]
+    pub model: Option<PathBuf>,
+
+    /// llama-cpp: the multimodal projector GGUF (`mmproj`) that lets the model see images.
+    #[cfg(feature = "llama-cpp")]
+    #[arg(long, value_name = "GGUF")]
+    pub mmproj: Option<PathBuf>,
+
+    /// llama-cpp: CPU threads (default: all cores).
+    #[cfg(feature = "llama-cpp")]
+    #[arg(long, value_name = "N")]
+    pub threads: Option<u32>,
+
+    /// llama-cpp: context size in tokens.
+    #[cfg(feature = "llama-cpp")]
+    #[arg(long, value_name = "TOKENS", default_value_t = 4096)]
+    pub ctx: u32,
 }
 
 /// What the chosen backend may need to know about the request.
@@ -73,6 +95,8 @@ impl BackendArgs {
         match self.backend.as_str() {
             #[cfg(feature = "mock")]
             "mock" => mock::build(self, scene),
+            #[cfg(feature = "llama-cpp")]
+            "llama-cpp" => llama_cpp::build(self),
             other => Err(CliError::refused(anyhow::anyhow!(
                 "unknown backend `{other}`; compiled in: {}",
                 compiled_in()
@@ -128,5 +152,33 @@ mod mock {
         serde_json::from_str(&text)
             .with_context(|| format!("{} is not a scene annotation", path.display()))
             .map_err(CliError::refused)
+    }
+}
+
+#[cfg(feature = "llama-cpp")]
+mod llama_cpp {
+    use std::sync::Arc;
+
+    use ambres::llama_cpp::LlamaCppBuilder;
+    use ambres::model::Vlm;
+
+    use super::{BackendArgs, CliError};
+
+    /// A GGUF model (and projector) loaded with llama.cpp, in core's guided-decoding loop.
+    pub fn build(args: &BackendArgs) -> Result<Arc<dyn Vlm>, CliError> {
+        let model = args.model.as_ref().ok_or_else(|| {
+            CliError::refused(ambres::Error::config(
+                "the llama-cpp backend needs --model FILE.gguf (and --mmproj FILE.gguf for images)",
+            ))
+        })?;
+        let mut builder = LlamaCppBuilder::new(model).context_size(args.ctx);
+        if let Some(mmproj) = &args.mmproj {
+            builder = builder.mmproj(mmproj);
+        }
+        if let Some(threads) = args.threads {
+            builder = builder.threads(threads);
+        }
+        let model = builder.build().map_err(CliError::refused)?;
+        Ok(Arc::new(model.into_vlm()))
     }
 }

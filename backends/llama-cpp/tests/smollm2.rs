@@ -277,14 +277,23 @@ fn knowno_letter_logprobs_come_back_for_a_to_e() {
             .unwrap_or_else(|| panic!("letter {letter} is not among the top 40: {top:?}"));
         assert!(entry.logprob.is_finite() && entry.logprob < 0.0);
     }
-    // They match a log-softmax of the session's own logits.
+    // They are the log-softmax of the session's own logits (up to float summation order: the second
+    // evaluation reuses the cached prompt and evaluates only its last token).
     let mut session = model.start(&request.messages).unwrap();
     let logits = session.logits().unwrap();
     let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let log_z = max + logits.iter().map(|l| (l - max).exp()).sum::<f32>().ln();
-    let id_a = model.tokenize("A")[0] as usize;
-    let a = top.iter().find(|t| t.token == "A").unwrap().logprob;
-    assert!((a - (logits[id_a] - log_z)).abs() < 1e-3);
+    for letter in ["A", "B", "C", "D", "E"] {
+        let id = (0..model.vocabulary().len() as u32)
+            .find(|&id| model.vocabulary().token_bytes(id) == Some(letter.as_bytes()))
+            .unwrap() as usize;
+        let reported = top.iter().find(|t| t.token == letter).unwrap().logprob;
+        let direct = logits[id] - log_z;
+        assert!(
+            (reported - direct).abs() < 0.05,
+            "{letter}: LocalVlm says {reported}, the logits say {direct}"
+        );
+    }
 }
 
 #[test]
