@@ -16,7 +16,9 @@ pub fn fixtures_dir() -> PathBuf {
     if let Some(cache) = std::env::var_os("AMBRES_CACHE") {
         return PathBuf::from(cache).join("fixtures");
     }
-    let home = std::env::var_os("HOME").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("."));
+    let home = std::env::var_os("HOME")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("."));
     home.join(".cache/ambres/fixtures")
 }
 
