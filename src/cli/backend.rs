@@ -23,6 +23,8 @@ pub const COMPILED_IN: &[&str] = &[
     "mock",
     #[cfg(feature = "llama-cpp")]
     "llama-cpp",
+    #[cfg(feature = "http")]
+    "http",
 ];
 
 /// The compiled-in backends as a comma-separated list (`none` when there are none).
@@ -73,6 +75,27 @@ pub struct BackendArgs {
     #[cfg(feature = "llama-cpp")]
     #[arg(long, value_name = "TOKENS", default_value_t = 4096)]
     pub ctx: u32,
+
+    /// http: the server's OpenAI API root, e.g. http://localhost:8000/v1 (default: $AMBRES_HTTP_BASE_URL).
+    #[cfg(feature = "http")]
+    #[arg(long, value_name = "URL")]
+    pub base_url: Option<String>,
+
+    /// http: the environment variable holding the API key (keys never go on the command line).
+    #[cfg(feature = "http")]
+    #[arg(long, value_name = "VAR", default_value = ambres::http::ENV_API_KEY)]
+    pub api_key_env: String,
+
+    /// http: the model name as the server knows it (default: $AMBRES_HTTP_MODEL, else the first listed).
+    #[cfg(feature = "http")]
+    #[arg(long, value_name = "NAME")]
+    pub model_name: Option<String>,
+
+    /// http: auto, openai, vllm, vllm-legacy, llama-server or ollama (default: $AMBRES_HTTP_SERVER_KIND,
+    /// else auto-detected).
+    #[cfg(feature = "http")]
+    #[arg(long, value_name = "KIND")]
+    pub server_kind: Option<String>,
 }
 
 /// What the chosen backend may need to know about the request.
@@ -97,11 +120,54 @@ impl BackendArgs {
             "mock" => mock::build(self, scene),
             #[cfg(feature = "llama-cpp")]
             "llama-cpp" => llama_cpp::build(self),
+            #[cfg(feature = "http")]
+            "http" => http::build(self),
             other => Err(CliError::refused(anyhow::anyhow!(
                 "unknown backend `{other}`; compiled in: {}",
                 compiled_in()
             ))),
         }
+    }
+}
+
+#[cfg(feature = "http")]
+mod http {
+    use std::sync::Arc;
+
+    use ambres::http::{ApiKey, ENV_API_KEY, HttpVlmBuilder, ServerKind};
+    use ambres::model::Vlm;
+
+    use super::{BackendArgs, CliError};
+
+    /// An OpenAI-compatible server: the `AMBRES_HTTP_*` settings, overridden by the options. The client's
+    /// own request limit is raised so that the caller's concurrency (`eval --concurrency`) governs.
+    pub fn build(args: &BackendArgs) -> Result<Arc<dyn Vlm>, CliError> {
+        let mut builder = HttpVlmBuilder::from_env()
+            .map_err(CliError::refused)?
+            .with_max_concurrent(256);
+        if let Some(url) = &args.base_url {
+            builder = builder.with_base_url(url);
+        }
+        match std::env::var(&args.api_key_env) {
+            Ok(key) if !key.trim().is_empty() => {
+                builder = builder.with_api_key(ApiKey::new(key.trim()));
+            }
+            _ if args.api_key_env != ENV_API_KEY => {
+                return Err(CliError::refused(ambres::Error::config(format!(
+                    "--api-key-env names {}, which is not set",
+                    args.api_key_env
+                ))));
+            }
+            _ => {}
+        }
+        if let Some(model) = &args.model_name {
+            builder = builder.with_model(model);
+        }
+        if let Some(kind) = &args.server_kind {
+            builder = builder
+                .with_server_kind(ServerKind::parse_setting(kind).map_err(CliError::refused)?);
+        }
+        Ok(Arc::new(builder.build().map_err(CliError::refused)?))
     }
 }
 
