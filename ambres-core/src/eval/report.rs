@@ -407,7 +407,7 @@ pub(crate) mod tests {
             points: vec![PointResult {
                 object: "red block".into(),
                 point: Some(Point::new(1.0, 2.0)),
-                inside: index % 3 != 0,
+                inside: !index.is_multiple_of(3),
             }],
             errors: if predicted.is_none() {
                 vec!["turn 2: boom".into()]
