@@ -299,27 +299,28 @@ impl<'a> Generation<'a> {
     }
 
     /// The `k` most likely tokens under the log-softmax of the current (unmasked) logits, most likely
-    /// first (ties by lowest id), and the log normaliser.
+    /// first (ties by lowest id), and the log normaliser. One pass for the normaliser and one for the
+    /// top-k (a bounded sorted list for small `k`, a selection for large `k`).
     fn top_logprobs(&mut self, k: usize) -> (Vec<TokenLogprob>, f32) {
         let log_z = log_sum_exp(&self.logits);
         let logits = &self.logits;
         self.order.clear();
-        self.order
-            .extend((0..logits.len() as u32).filter(|&id| !logits[id as usize].is_nan()));
-        let by_score = |a: &u32, b: &u32| {
-            logits[*b as usize]
-                .total_cmp(&logits[*a as usize])
-                .then(a.cmp(b))
-        };
-        let k = k.min(self.order.len());
-        if k == 0 {
-            return (Vec::new(), log_z);
+        if k <= SMALL_TOP_K {
+            top_k_small(logits, k, &mut self.order);
+        } else {
+            self.order
+                .extend((0..logits.len() as u32).filter(|&id| !logits[id as usize].is_nan()));
+            let by_score = |a: &u32, b: &u32| {
+                logits[*b as usize]
+                    .total_cmp(&logits[*a as usize])
+                    .then(a.cmp(b))
+            };
+            if k < self.order.len() {
+                self.order.select_nth_unstable_by(k - 1, by_score);
+                self.order.truncate(k);
+            }
+            self.order.sort_unstable_by(by_score);
         }
-        if k < self.order.len() {
-            self.order.select_nth_unstable_by(k - 1, by_score);
-            self.order.truncate(k);
-        }
-        self.order.sort_unstable_by(by_score);
         let top = self
             .order
             .iter()
@@ -357,6 +358,32 @@ impl<'a> Generation<'a> {
     }
 }
 
+/// Up to this `k`, top-k uses one pass with a bounded sorted list.
+const SMALL_TOP_K: usize = 64;
+
+/// The ids of the `k` largest non-NaN `logits` into `out`, largest first, lowest id first on ties. One
+/// pass; most entries cost one comparison against the current k-th score.
+fn top_k_small(logits: &[f32], k: usize, out: &mut Vec<u32>) {
+    if k == 0 {
+        return;
+    }
+    let mut floor = f32::NEG_INFINITY;
+    for (id, &l) in logits.iter().enumerate() {
+        if l.is_nan() || (out.len() == k && l <= floor) {
+            continue;
+        }
+        // Insert after every kept entry scoring at least `l` (earlier ids win ties).
+        let at = out.partition_point(|&o| logits[o as usize] >= l);
+        if out.len() == k {
+            out.pop();
+        }
+        out.insert(at, id as u32);
+        if out.len() == k {
+            floor = logits[out[k - 1] as usize];
+        }
+    }
+}
+
 fn find(haystack: &[u8], needle: &[u8]) -> Option<usize> {
     haystack.windows(needle.len()).position(|w| w == needle)
 }
@@ -374,7 +401,7 @@ fn log_sum_exp(xs: &[f32]) -> f32 {
     let sum: f64 = xs
         .iter()
         .filter(|x| x.is_finite())
-        .map(|&x| f64::from(x - max).exp())
+        .map(|&x| f64::from((x - max).exp()))
         .sum();
     max + sum.ln() as f32
 }
@@ -591,6 +618,17 @@ mod tests {
         assert!((f64::from(steps[0].top[0].logprob) - expected).abs() < 1e-4);
         let total: f32 = steps[1].top.iter().map(|t| t.logprob.exp()).sum();
         assert!(total <= 1.0 + 1e-5);
+        // The selection path for large k agrees with the one-pass path.
+        let wide = vlm("ab")
+            .chat(request().with_top_logprobs(100))
+            .await
+            .unwrap()
+            .logprobs
+            .unwrap();
+        assert_eq!(wide[0].top.len(), 100);
+        assert_eq!(wide[0].top[..3], steps[0].top[..]);
+        // `a`, then the ties in id order: bytes 0–96, 98 (`b`), 99 (`c`).
+        assert_eq!(wide[0].top[99].token, "c");
     }
 
     #[tokio::test]
@@ -697,6 +735,36 @@ mod tests {
         assert_eq!(reply.text, "ok");
         assert_eq!(v.name(), "parrot");
         assert_eq!(v.with_name("renamed").name(), "renamed");
+    }
+
+    #[test]
+    fn small_and_large_top_k_agree() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..50 {
+            // Few distinct values, so ties are common; some NaN and -inf.
+            let logits: Vec<f32> = (0..300)
+                .map(|_| match rng.random_range(0..12) {
+                    0 => f32::NAN,
+                    1 => f32::NEG_INFINITY,
+                    v => v as f32,
+                })
+                .collect();
+            for k in [0, 1, 3, 10, 64] {
+                let mut small = Vec::new();
+                top_k_small(&logits, k, &mut small);
+                let mut all: Vec<u32> = (0..300u32)
+                    .filter(|&i| !logits[i as usize].is_nan())
+                    .collect();
+                all.sort_by(|a, b| {
+                    logits[*b as usize]
+                        .total_cmp(&logits[*a as usize])
+                        .then(a.cmp(b))
+                });
+                all.truncate(k);
+                assert_eq!(small, all, "k = {k}");
+            }
+        }
     }
 
     #[test]
