@@ -2,12 +2,11 @@
 //! a scripted user, and the agent's turns, questions, follow-ups and locator results.
 #![cfg(feature = "mock")]
 
-use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use ambres::agent::{Agent, Resolution};
+use ambres::dataset::SceneAnnotation;
 use ambres::dataset::tabletop::{TabletopConfig, TabletopScene};
-use ambres::dataset::{SceneAnnotation, SceneObject};
 use ambres::mock::{SceneOracle, ScriptedModel};
 use ambres::model::Vlm;
 use ambres::outputs::SchemaOutput;
@@ -17,27 +16,7 @@ use ambres::user::ScriptedUser;
 
 /// 200×80: a red block on the left, a blue block on the right, a green bowl at the top middle.
 fn scene() -> SceneAnnotation {
-    let object = |name: &str, class: &str, color: &str, x: f32, y: f32| SceneObject {
-        name: name.into(),
-        class: class.into(),
-        color: Some(color.into()),
-        center: Point::new(x, y),
-        instance_id: None,
-    };
-    SceneAnnotation {
-        id: "two-blocks".into(),
-        width: 200,
-        height: 80,
-        objects: vec![
-            object("red block", "block", "red", 50.0, 40.0),
-            object("blue block", "block", "blue", 150.0, 40.0),
-            object("green bowl", "bowl", "green", 100.0, 10.0),
-        ],
-        ambiguity_map: BTreeMap::from([(
-            "block".to_string(),
-            vec!["red block".to_string(), "blue block".to_string()],
-        )]),
-    }
+    ambres::mock::example_scene()
 }
 
 fn observation() -> Arc<Observation> {

@@ -1,9 +1,14 @@
 //! Draws resolved objects onto the scene image: a marker at each point and the object's name beside it,
 //! in an embedded 8×8 bitmap font (no system font needed).
 
+use std::path::Path;
+
 use image::{Rgb, RgbImage};
 
+use ambres::agent::Resolution;
 use ambres::scene::Point;
+
+use super::CliError;
 
 /// One thing to draw: a labelled object with its points.
 #[derive(Clone, Debug)]
@@ -50,6 +55,35 @@ pub fn annotate(image: &RgbImage, marks: &[Mark]) -> RgbImage {
         }
     }
     out
+}
+
+/// The marks of a resolution: every located object with its points.
+pub fn marks(resolution: &Resolution) -> Vec<Mark> {
+    resolution
+        .located
+        .iter()
+        .map(|o| Mark {
+            label: o.name.clone(),
+            points: o.points.clone(),
+        })
+        .collect()
+}
+
+/// Draws `resolution`'s located objects on `image` and writes the result to `path` as PNG.
+pub fn write_annotated(
+    image: &RgbImage,
+    resolution: &Resolution,
+    path: &Path,
+) -> Result<(), CliError> {
+    annotate(image, &marks(resolution))
+        .save_with_format(path, image::ImageFormat::Png)
+        .map_err(|e| {
+            ambres::Error::Image {
+                reason: format!("cannot write {}", path.display()),
+                source: Some(Box::new(e)),
+            }
+            .into()
+        })
 }
 
 fn put(image: &mut RgbImage, x: i64, y: i64, colour: Rgb<u8>) {

@@ -12,7 +12,6 @@ use ambres::user::{ScriptedUser, TerminalUser, User};
 use super::CliError;
 use super::annotate;
 use super::backend::{BackendArgs, Scene};
-use super::demo;
 
 /// Resolve one task on one image, asking on the terminal when it is ambiguous.
 #[derive(Debug, clap::Args)]
@@ -66,14 +65,8 @@ pub fn run(args: AskArgs) -> Result<ExitCode, CliError> {
     println!("{}", serde_json::to_string_pretty(&resolution)?);
 
     std::fs::create_dir_all(&args.out).map_err(|e| ambres::Error::io(&args.out, e))?;
-    let annotated = annotate::annotate(observation.image(), &demo::marks(&resolution));
     let path = args.out.join("annotated.png");
-    annotated
-        .save_with_format(&path, image::ImageFormat::Png)
-        .map_err(|e| ambres::Error::Image {
-            reason: format!("cannot write {}", path.display()),
-            source: Some(Box::new(e)),
-        })?;
+    annotate::write_annotated(observation.image(), &resolution, &path)?;
     eprintln!("wrote {}", path.display());
     Ok(ExitCode::SUCCESS)
 }

@@ -13,7 +13,7 @@ use ambres::prompts;
 use ambres::user::ScriptedUser;
 
 use super::CliError;
-use super::annotate::{self, Mark};
+use super::annotate;
 use super::backend::{BackendArgs, Scene};
 
 /// Run the whole dialogue on a generated tabletop scene (mock backend: no downloads).
@@ -119,18 +119,6 @@ pub fn print_dialogue(resolution: &Resolution) {
     }
 }
 
-/// The marks for the annotated image: every located object with its points.
-pub fn marks(resolution: &Resolution) -> Vec<Mark> {
-    resolution
-        .located
-        .iter()
-        .map(|o| Mark {
-            label: o.name.clone(),
-            points: o.points.clone(),
-        })
-        .collect()
-}
-
 /// Runs `ambres demo`.
 pub fn run(args: DemoArgs) -> Result<ExitCode, CliError> {
     let scene = TabletopScene::generate(&TabletopConfig::default(), args.seed)?;
@@ -168,14 +156,8 @@ pub fn run(args: DemoArgs) -> Result<ExitCode, CliError> {
         runtime.block_on(Agent::from_vlm(vlm).run(Arc::clone(&observation), &task, &user))?;
     print_dialogue(&resolution);
 
-    let annotated = annotate::annotate(observation.image(), &marks(&resolution));
     let annotated_png = args.out.join("annotated.png");
-    annotated
-        .save_with_format(&annotated_png, image::ImageFormat::Png)
-        .map_err(|e| ambres::Error::Image {
-            reason: format!("cannot write {}", annotated_png.display()),
-            source: Some(Box::new(e)),
-        })?;
+    annotate::write_annotated(observation.image(), &resolution, &annotated_png)?;
     write(
         &args.out.join("resolution.json"),
         serde_json::to_string_pretty(&resolution)?.as_bytes(),

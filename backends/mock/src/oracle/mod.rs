@@ -2,14 +2,14 @@
 
 mod rules;
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::hash::{Hash, Hasher};
 
-use ambres_core::dataset::SceneAnnotation;
+use ambres_core::dataset::{SceneAnnotation, SceneObject};
 use ambres_core::model::{Message, Role};
 use ambres_core::outputs::SchemaOutput;
 use ambres_core::prompts::{self, AMBIGUITY_QUESTION};
-use ambres_core::scene::Observation;
+use ambres_core::scene::{Observation, Point};
 use ambres_core::{Error, Result};
 use image::RgbImage;
 
@@ -45,6 +45,33 @@ pub struct SceneOracle {
 enum Scenes {
     One(SceneAnnotation),
     ByImage(HashMap<u64, SceneAnnotation>),
+}
+
+/// A small hand-made scene for tests and examples: 200×80 pixels, a red block on the left at (50, 40), a
+/// blue block on the right at (150, 40), a green bowl at the top middle at (100, 10); `"block"` is
+/// ambiguous between the two blocks.
+pub fn example_scene() -> SceneAnnotation {
+    let object = |name: &str, class: &str, color: &str, x: f32, y: f32| SceneObject {
+        name: name.into(),
+        class: class.into(),
+        color: Some(color.into()),
+        center: Point::new(x, y),
+        instance_id: None,
+    };
+    SceneAnnotation {
+        id: "example".into(),
+        width: 200,
+        height: 80,
+        objects: vec![
+            object("red block", "block", "red", 50.0, 40.0),
+            object("blue block", "block", "blue", 150.0, 40.0),
+            object("green bowl", "bowl", "green", 100.0, 10.0),
+        ],
+        ambiguity_map: BTreeMap::from([(
+            "block".to_string(),
+            vec!["red block".to_string(), "blue block".to_string()],
+        )]),
+    }
 }
 
 /// A 64-bit hash of an image's size and RGB bytes: the key of a scene in a multi-scene oracle. Equal images
@@ -204,39 +231,10 @@ impl ReplyPolicy for SceneOracle {
 }
 
 #[cfg(test)]
-pub(crate) mod tests {
-    use std::collections::BTreeMap;
+mod tests {
     use std::sync::Arc;
 
-    use ambres_core::dataset::SceneObject;
-    use ambres_core::scene::Point;
-
     use super::*;
-
-    /// 200×80: a red block left, a blue block right, a green bowl at the top middle.
-    pub(crate) fn two_blocks_scene() -> SceneAnnotation {
-        let object = |name: &str, class: &str, color: &str, x: f32, y: f32| SceneObject {
-            name: name.into(),
-            class: class.into(),
-            color: Some(color.into()),
-            center: Point::new(x, y),
-            instance_id: None,
-        };
-        SceneAnnotation {
-            id: "two-blocks".into(),
-            width: 200,
-            height: 80,
-            objects: vec![
-                object("red block", "block", "red", 50.0, 40.0),
-                object("blue block", "block", "blue", 150.0, 40.0),
-                object("green bowl", "bowl", "green", 100.0, 10.0),
-            ],
-            ambiguity_map: BTreeMap::from([(
-                "block".to_string(),
-                vec!["red block".to_string(), "blue block".to_string()],
-            )]),
-        }
-    }
 
     fn reply(oracle: &SceneOracle, messages: &[Message]) -> String {
         oracle.reply(messages).unwrap().text
@@ -244,7 +242,7 @@ pub(crate) mod tests {
 
     #[test]
     fn answers_each_turn_of_the_dialogue() {
-        let oracle = SceneOracle::new(two_blocks_scene());
+        let oracle = SceneOracle::new(example_scene());
         let mut messages = vec![Message::user(
             "<image>\nTASK DESCRIPTION: Put the block in the bowl.",
         )];
@@ -285,7 +283,7 @@ pub(crate) mod tests {
 
     #[test]
     fn few_shot_examples_are_ignored() {
-        let oracle = SceneOracle::new(two_blocks_scene());
+        let oracle = SceneOracle::new(example_scene());
         let messages = vec![
             Message::user("TASK DESCRIPTION: Put the banana in the drawer."),
             Message::assistant(r#"{"task_objects":["banana","drawer"]}"#),
@@ -307,7 +305,7 @@ pub(crate) mod tests {
 
     #[test]
     fn locator_points_or_finds_none() {
-        let oracle = SceneOracle::new(two_blocks_scene());
+        let oracle = SceneOracle::new(example_scene());
         assert_eq!(
             reply(&oracle, &[Message::user("Find the blue block.")]),
             r#"<point x="75.0" y="50.0" alt="blue block">blue block</point>"#
@@ -320,7 +318,7 @@ pub(crate) mod tests {
 
     #[test]
     fn unknown_conversations_are_refused() {
-        let oracle = SceneOracle::new(two_blocks_scene());
+        let oracle = SceneOracle::new(example_scene());
         let err = oracle
             .reply(&[Message::user("Tell me a joke")])
             .unwrap_err();
@@ -333,10 +331,10 @@ pub(crate) mod tests {
     fn many_scenes_are_told_apart_by_image() {
         let red = RgbImage::from_pixel(200, 80, image::Rgb([200, 0, 0]));
         let blue = RgbImage::from_pixel(200, 80, image::Rgb([0, 0, 200]));
-        let mut other = two_blocks_scene();
+        let mut other = example_scene();
         other.objects.retain(|o| o.name != "blue block");
         other.ambiguity_map.clear();
-        let oracle = SceneOracle::with_scenes([(&red, two_blocks_scene()), (&blue, other)]);
+        let oracle = SceneOracle::with_scenes([(&red, example_scene()), (&blue, other)]);
         let ask = |image: &RgbImage| {
             let obs = Arc::new(Observation::new(image.clone()).unwrap());
             reply(

@@ -305,7 +305,7 @@ mod tests {
     use ambres_core::scene::Point;
 
     use super::*;
-    use crate::oracle::tests::two_blocks_scene;
+    use crate::oracle::example_scene;
 
     fn objects(names: &[&str]) -> TaskObjects {
         TaskObjects {
@@ -315,7 +315,7 @@ mod tests {
 
     #[test]
     fn grounding_takes_the_longest_match_in_task_order() {
-        let scene = two_blocks_scene();
+        let scene = example_scene();
         assert_eq!(
             ground(&scene, "Put the block in the green bowl."),
             objects(&["block", "green bowl"])
@@ -334,7 +334,7 @@ mod tests {
 
     #[test]
     fn ambiguity_follows_the_map() {
-        let scene = two_blocks_scene();
+        let scene = example_scene();
         let v = classify(&scene, &objects(&["block", "green bowl"]));
         assert!(v.task_ambiguous);
         assert_eq!(v.explanation, "There are multiple blocks");
@@ -347,7 +347,7 @@ mod tests {
 
     #[test]
     fn answers_pick_the_instance() {
-        let scene = two_blocks_scene();
+        let scene = example_scene();
         let task = objects(&["block", "green bowl"]);
         for (answer, expected) in [
             ("I mean the red one", "red block"),
@@ -372,7 +372,7 @@ mod tests {
     #[test]
     fn answers_narrow_among_same_coloured_instances() {
         // As the tabletop generator names them: two red blocks told apart by position.
-        let mut scene = two_blocks_scene();
+        let mut scene = example_scene();
         scene.objects[1].name = "red block on the right".into();
         scene.objects[1].color = Some("red".into());
         scene.objects[0].name = "red block on the left".into();
@@ -423,7 +423,7 @@ mod tests {
 
     #[test]
     fn points_are_percent_of_the_centre() {
-        let scene = two_blocks_scene();
+        let scene = example_scene();
         assert_eq!(
             point(&scene, "red block"),
             r#"<point x="25.0" y="50.0" alt="red block">red block</point>"#
