@@ -750,6 +750,23 @@ mod tests {
         assert_eq!(agent.max_questions(), DEFAULT_MAX_QUESTIONS);
     }
 
+    /// Agents, episodes and their futures can move across threads (e.g. `tokio::spawn`).
+    #[test]
+    fn agents_and_their_futures_are_send() {
+        fn send<T: Send>(_: &T) {}
+        fn sync<T: Send + Sync>() {}
+        sync::<Agent>();
+        sync::<Episode>();
+        sync::<Resolution>();
+        let vlm = Arc::new(QueueVlm::new(&[]));
+        let agent = agent(&vlm, 1);
+        let user = ScriptedUser::new(Vec::<String>::new());
+        let run = agent.run(observation(), "t", &user);
+        send(&run);
+        let assess = agent.assess(observation(), "t");
+        send(&assess);
+    }
+
     #[tokio::test]
     async fn a_failing_role_surfaces_its_error() {
         let vlm = Arc::new(QueueVlm::new(&["not json"]));
