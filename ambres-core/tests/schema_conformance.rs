@@ -119,11 +119,15 @@ fn json_schema_test_suite_draft2020_12() {
             let instances = case["tests"].as_array().cloned().unwrap_or_default();
             counts.cases += 1;
             counts.tests += instances.len();
+            let started = std::time::Instant::now();
             let built = TokenIndex::build(
                 &Constraint::JsonSchema(case["schema"].clone()),
                 &vocabulary,
                 &options,
             );
+            if verbose && started.elapsed().as_millis() > 500 {
+                println!("slow {key} ({description}): {:?}", started.elapsed());
+            }
             let (outcome, marks) = match built {
                 Err(error) => {
                     if verbose {

@@ -15,6 +15,9 @@ use super::{SchemaOptions, formats, numbers, pattern};
 use crate::decoding::Whitespace;
 use crate::{Error, Result};
 
+/// Most nested subschema normalisations or compilations on one path.
+const MAX_NESTING: usize = 96;
+
 /// One compilation: the document, the options and the running limits.
 pub(super) struct Compiler<'a> {
     pub options: SchemaOptions,
@@ -24,6 +27,8 @@ pub(super) struct Compiler<'a> {
     /// Some `$ref` was cut off at `max_recursion_depth`.
     pub pruned: bool,
     nodes: usize,
+    /// Nested normalisations and compilations in progress (bounds the native stack).
+    nesting: usize,
     any_values: Vec<Option<String>>,
 }
 
@@ -86,6 +91,7 @@ impl<'a> Compiler<'a> {
             ws,
             pruned: false,
             nodes: 0,
+            nesting: 0,
             any_values: Vec::new(),
         })
     }
@@ -103,6 +109,23 @@ impl<'a> Compiler<'a> {
             });
         }
         Ok(())
+    }
+
+    /// Runs `f` one nesting level deeper, failing with `max_recursion_depth` beyond [`MAX_NESTING`] levels
+    /// (long `$ref` chains, deeply nested schemas) instead of overflowing the stack.
+    pub fn nested<T>(&mut self, f: impl FnOnce(&mut Self) -> Result<T>) -> Result<T> {
+        if self.nesting >= MAX_NESTING {
+            return Err(Error::LimitExceeded {
+                limit: "max_recursion_depth",
+                detail: format!(
+                    "the schema nests subschemas or `$ref`s more than {MAX_NESTING} deep"
+                ),
+            });
+        }
+        self.nesting += 1;
+        let out = f(self);
+        self.nesting -= 1;
+        out
     }
 
     /// Fails with `max_regex_bytes` when `s` is too long.
@@ -168,6 +191,10 @@ impl<'a> Compiler<'a> {
 
     /// The regex of values satisfying every schema of `conj` (empty: any value); `None` when none does.
     pub fn compile_conj(&mut self, conj: &[SRef<'a>]) -> Result<Option<String>> {
+        self.nested(|this| this.compile_conj_here(conj))
+    }
+
+    fn compile_conj_here(&mut self, conj: &[SRef<'a>]) -> Result<Option<String>> {
         if conj.is_empty() {
             return Ok(Some(self.any_value(self.options.any_value_depth)));
         }

@@ -363,6 +363,10 @@ impl<'a> Compiler<'a> {
 
     /// Normalises one schema: its keywords, `$ref` and `allOf` merged; `anyOf`/`oneOf` kept as groups.
     pub(super) fn normalize(&mut self, s: &SRef<'a>) -> Result<Norm<'a>> {
+        self.nested(|this| this.normalize_here(s))
+    }
+
+    fn normalize_here(&mut self, s: &SRef<'a>) -> Result<Norm<'a>> {
         self.tick()?;
         let map = match s.value {
             Value::Bool(true) => return Ok(Norm::any()),

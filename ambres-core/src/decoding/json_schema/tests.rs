@@ -507,6 +507,27 @@ fn limits_are_enforced() {
         Err(Error::LimitExceeded { limit, .. }) => assert_eq!(limit, "max_regex_bytes"),
         other => panic!("expected max_regex_bytes, got {other:?}"),
     }
+    // A long chain of references (flat JSON, deep expansion) is a limit, not a stack overflow.
+    let mut defs = serde_json::Map::new();
+    for i in 0..1000 {
+        defs.insert(
+            format!("d{i}"),
+            json!({"$ref": format!("#/$defs/d{}", i + 1)}),
+        );
+    }
+    defs.insert("d1000".into(), json!({"type": "null"}));
+    match schema_to_regex(
+        &json!({"$defs": defs, "$ref": "#/$defs/d0"}),
+        &SchemaOptions::default(),
+    ) {
+        Err(Error::LimitExceeded { limit, .. }) => assert_eq!(limit, "max_recursion_depth"),
+        other => panic!("expected max_recursion_depth, got {other:?}"),
+    }
+    let mut deep = json!({"type": "integer"});
+    for _ in 0..40 {
+        deep = json!({"type": "object", "properties": {"a": deep}, "required": ["a"], "additionalProperties": false});
+    }
+    assert!(schema_to_regex(&deep, &SchemaOptions::default()).is_ok());
     let branches: Vec<_> = (0..4)
         .map(|i| json!({"anyOf": [{"minimum": i}, {"maximum": i}]}))
         .collect();
