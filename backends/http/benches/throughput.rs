@@ -35,20 +35,24 @@ fn request(constrained: bool) -> ChatRequest {
     ])
     .with_max_tokens(64);
     if constrained {
-        request.with_constraint(Constraint::JsonSchema(json!({
-            "type": "object",
-            "properties": {"task_objects": {"type": "array", "items": {"type": "string"}}},
-            "required": ["task_objects"],
-            "additionalProperties": false
-        })))
+        request.with_constraint(Constraint::JsonSchema(schema()))
     } else {
         request
     }
 }
 
-/// The same body our client sends for the unconstrained request, built once.
-fn bare_body() -> Vec<u8> {
-    serde_json::to_vec(&json!({
+fn schema() -> serde_json::Value {
+    json!({
+        "type": "object",
+        "properties": {"task_objects": {"type": "array", "items": {"type": "string"}}},
+        "required": ["task_objects"],
+        "additionalProperties": false
+    })
+}
+
+/// The same body our client sends (with the schema as OpenAI's `response_format`, or without), built once.
+fn bare_body(constrained: bool) -> bytes::Bytes {
+    let mut body = json!({
         "model": "bench",
         "messages": [
             {"role": "system", "content": "You resolve ambiguous robot tasks."},
@@ -57,8 +61,26 @@ fn bare_body() -> Vec<u8> {
         "max_tokens": 64,
         "temperature": 0.0,
         "stream": false
-    }))
-    .expect("serialisable")
+    });
+    if constrained {
+        body["response_format"] = json!({"type": "json_schema",
+            "json_schema": {"name": "ambres_reply", "schema": schema(), "strict": true}});
+    }
+    bytes::Bytes::from(serde_json::to_vec(&body).expect("serialisable"))
+}
+
+/// One bare call: POST the prebuilt body, read it, parse the JSON, take the text.
+async fn bare_call(client: reqwest::Client, url: Arc<str>, body: bytes::Bytes) {
+    let response = client
+        .post(&*url)
+        .header("content-type", "application/json")
+        .body(body)
+        .send()
+        .await
+        .expect("bare request");
+    let bytes = response.bytes().await.expect("bare body");
+    let json: serde_json::Value = serde_json::from_slice(&bytes).expect("bare JSON");
+    assert_eq!(json["choices"][0]["message"]["content"], REPLY);
 }
 
 /// Runs `total` requests with `concurrency` workers; seconds taken.
@@ -97,12 +119,11 @@ fn main() {
         .expect("tokio runtime");
     runtime.block_on(async move {
         let server = FaultServer::start_quiet(Step::Reply(Canned::completion(REPLY))).await;
-        let url = server.chat_url();
+        let url: Arc<str> = server.chat_url().into();
         let bare = reqwest::Client::builder()
             .timeout(Duration::from_secs(30))
             .build()
             .expect("reqwest client");
-        let body = bytes::Bytes::from(bare_body());
         let ours = Arc::new(
             HttpVlm::builder()
                 .with_base_url(server.base_url())
@@ -115,46 +136,33 @@ fn main() {
         );
 
         println!(
-            "ambres-http throughput against the fault server (zero delay): {ROUNDS} interleaved rounds of \
-             {total} requests per client and concurrency; medians"
+            "ambres-http against the fault server (zero delay, 127.0.0.1): {ROUNDS} interleaved rounds of \
+             {total} requests per cell; medians"
         );
         println!(
-            "| concurrency | bare reqwest req/s | HttpVlm req/s | HttpVlm + JSON Schema req/s | overhead (unconstrained) | overhead (schema) |"
+            "| concurrency | bare reqwest req/s | HttpVlm req/s | overhead | bare + schema req/s | HttpVlm + schema (validated) req/s | overhead |"
         );
-        println!("|---|---|---|---|---|---|");
+        println!("|---|---|---|---|---|---|---|");
         for concurrency in [1usize, 8, 32] {
             // Warm the connection pools of both clients.
             for _ in 0..concurrency.max(4) {
-                let _ = bare.post(&url).body(body.clone()).send().await;
+                bare_call(bare.clone(), Arc::clone(&url), bare_body(false)).await;
                 let _ = ours.chat(request(false)).await;
             }
-            let (mut bare_t, mut ours_t, mut schema_t) = (Vec::new(), Vec::new(), Vec::new());
-            let (mut ours_ratio, mut schema_ratio) = (Vec::new(), Vec::new());
-            // Each round measures the three back to back, so a change in machine load hits all three
-            // alike; the overhead is the median of the per-round ratios.
+            // [bare, ours] × [plain, schema]: seconds per request of each round, and per-round ratios.
+            let mut times: [[Vec<f64>; 2]; 2] = Default::default();
+            let mut ratios: [Vec<f64>; 2] = Default::default();
+            // Each round measures all four back to back, so a change in machine load hits them alike; the
+            // overhead is the median of the per-round ratios.
             for _ in 0..ROUNDS {
-                let (client, url, body) = (bare.clone(), url.clone(), body.clone());
-                let t_bare = drive(total, concurrency, move || {
-                    let (client, url, body) = (client.clone(), url.clone(), body.clone());
-                    async move {
-                        let response = client
-                            .post(&url)
-                            .header("content-type", "application/json")
-                            .body(body)
-                            .send()
-                            .await
-                            .expect("bare request");
-                        let bytes = response.bytes().await.expect("bare body");
-                        let json: serde_json::Value =
-                            serde_json::from_slice(&bytes).expect("bare JSON");
-                        assert_eq!(json["choices"][0]["message"]["content"], REPLY);
-                    }
-                })
-                .await;
-                let mut ours_pair = [0.0; 2];
                 for (slot, constrained) in [false, true].into_iter().enumerate() {
+                    let (client, url, body) = (bare.clone(), Arc::clone(&url), bare_body(constrained));
+                    let t_bare = drive(total, concurrency, move || {
+                        bare_call(client.clone(), Arc::clone(&url), body.clone())
+                    })
+                    .await;
                     let vlm = Arc::clone(&ours);
-                    ours_pair[slot] = drive(total, concurrency, move || {
+                    let t_ours = drive(total, concurrency, move || {
                         let vlm = Arc::clone(&vlm);
                         async move {
                             let reply = vlm.chat(request(constrained)).await.expect("our request");
@@ -162,22 +170,27 @@ fn main() {
                         }
                     })
                     .await;
+                    times[0][slot].push(t_bare);
+                    times[1][slot].push(t_ours);
+                    ratios[slot].push(t_ours / t_bare);
                 }
-                bare_t.push(t_bare);
-                ours_t.push(ours_pair[0]);
-                schema_t.push(ours_pair[1]);
-                ours_ratio.push(ours_pair[0] / t_bare);
-                schema_ratio.push(ours_pair[1] / t_bare);
             }
+            let rate = |v: &mut Vec<f64>| 1.0 / median(v);
+            let [[bare_plain, bare_schema], [ours_plain, ours_schema]] = &mut times;
+            let [plain_ratio, schema_ratio] = &mut ratios;
             println!(
-                "| {concurrency} | {:.0} | {:.0} | {:.0} | {:+.1} % | {:+.1} % |",
-                1.0 / median(&mut bare_t),
-                1.0 / median(&mut ours_t),
-                1.0 / median(&mut schema_t),
-                (median(&mut ours_ratio) - 1.0) * 100.0,
-                (median(&mut schema_ratio) - 1.0) * 100.0,
+                "| {concurrency} | {:.0} | {:.0} | {:+.1} % | {:.0} | {:.0} | {:+.1} % |",
+                rate(bare_plain),
+                rate(ours_plain),
+                (median(plain_ratio) - 1.0) * 100.0,
+                rate(bare_schema),
+                rate(ours_schema),
+                (median(schema_ratio) - 1.0) * 100.0,
             );
         }
-        println!("(overhead = time per request of HttpVlm::chat over the bare reqwest call, same process, same server)");
+        println!(
+            "(overhead = time per request of HttpVlm::chat over a bare reqwest POST of the same bytes, read and \
+             parsed as JSON; ours builds the body from a ChatRequest and, with a schema, validates the reply)"
+        );
     });
 }
