@@ -470,6 +470,7 @@ mod tests {
     impl TokenSession for ParrotSession {
         fn logits(&mut self) -> Result<&[f32]> {
             let reply = &self.reply;
+            assert!(&reply[..] != b"PANIC", "the parrot model crashed");
             self.logits.fill(0.0);
             if self.logits.len() < self.vocab_len {
                 return Ok(&self.logits);
@@ -726,6 +727,22 @@ mod tests {
             .unwrap();
         assert_eq!(reply.text, "é\u{fffd}a");
         assert_eq!(reply.generated_tokens, 4);
+    }
+
+    #[tokio::test]
+    async fn a_crashing_model_is_a_model_error_not_a_crash() {
+        let err = vlm("PANIC").chat(request()).await.unwrap_err();
+        assert!(
+            matches!(
+                &err,
+                Error::Model {
+                    backend: "local",
+                    source: Some(_),
+                    ..
+                }
+            ),
+            "{err}"
+        );
     }
 
     #[test]
