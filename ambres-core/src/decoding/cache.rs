@@ -15,8 +15,11 @@ struct Key {
     options: CompileOptions,
 }
 
-fn cache() -> &'static Mutex<Vec<(Key, Arc<TokenIndex>)>> {
-    static CACHE: OnceLock<Mutex<Vec<(Key, Arc<TokenIndex>)>>> = OnceLock::new();
+/// Entries, least recently used first.
+type Entries = Vec<(Key, Arc<TokenIndex>)>;
+
+fn cache() -> &'static Mutex<Entries> {
+    static CACHE: OnceLock<Mutex<Entries>> = OnceLock::new();
     CACHE.get_or_init(|| Mutex::new(Vec::new()))
 }
 

@@ -204,7 +204,105 @@ impl ByteDfa {
             table,
             accepting,
             start,
-        })
+        }
+        .minimized())
+    }
+
+    /// Merges equivalent states (Moore's partition refinement: split blocks by acceptance, then by the
+    /// blocks their transitions lead to, until stable). Schema regexes determinize into many equivalent
+    /// states (one per way of reaching the same remainder), and every state costs a trie walk.
+    ///
+    /// Cost: O(states × classes) per round; rounds are bounded by the longest distinguishing suffix.
+    fn minimized(self) -> ByteDfa {
+        let n = self.len();
+        if n == 0 {
+            return self;
+        }
+        let k = self.class_count;
+        let mut block: Vec<u32> = self.accepting.iter().map(|&a| a as u32).collect();
+        let mut blocks = if block.iter().all(|&b| b == block[0]) {
+            1
+        } else {
+            2
+        };
+        // Each round: every state's signature (its block, then the block of each transition) in a flat
+        // buffer; states with equal signatures form the next round's blocks.
+        let width = k + 1;
+        let mut signatures: Vec<u32> = vec![0; n * width];
+        let mut ids: std::collections::HashMap<u64, Vec<u32>> = std::collections::HashMap::new();
+        let mut next_block = vec![0u32; n];
+        let mut representatives: Vec<u32> = Vec::new();
+        loop {
+            ids.clear();
+            representatives.clear();
+            for state in 0..n {
+                let row = &mut signatures[state * width..(state + 1) * width];
+                row[0] = block[state];
+                for (slot, &target) in row[1..].iter_mut().zip(self.row(state as u32)) {
+                    *slot = if target == DEAD {
+                        DEAD
+                    } else {
+                        block[target as usize]
+                    };
+                }
+                let digest = row.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &v| {
+                    (h ^ v as u64).wrapping_mul(0x0000_0100_0000_01b3)
+                });
+                let candidates = ids.entry(digest).or_default();
+                let found = candidates.iter().copied().find(|&b| {
+                    let rep = representatives[b as usize] as usize;
+                    signatures[rep * width..(rep + 1) * width]
+                        == signatures[state * width..(state + 1) * width]
+                });
+                next_block[state] = match found {
+                    Some(b) => b,
+                    None => {
+                        let b = representatives.len() as u32;
+                        representatives.push(state as u32);
+                        candidates.push(b);
+                        b
+                    }
+                };
+            }
+            let count = representatives.len();
+            std::mem::swap(&mut block, &mut next_block);
+            if count == blocks {
+                break;
+            }
+            blocks = count;
+        }
+        if blocks == n {
+            return self;
+        }
+        // Number blocks in order of first appearance so the start state (0) stays 0.
+        let mut order = vec![DEAD; blocks];
+        let mut count = 0u32;
+        for &b in &block {
+            if order[b as usize] == DEAD {
+                order[b as usize] = count;
+                count += 1;
+            }
+        }
+        let mut table = vec![DEAD; blocks * k];
+        let mut accepting = vec![false; blocks];
+        for state in 0..n {
+            let b = order[block[state] as usize] as usize;
+            accepting[b] = self.accepting[state];
+            for (class, &target) in self.row(state as u32).iter().enumerate() {
+                table[b * k + class] = if target == DEAD {
+                    DEAD
+                } else {
+                    order[block[target as usize] as usize]
+                };
+            }
+        }
+        ByteDfa {
+            classes: self.classes,
+            class_count: k,
+            table,
+            accepting,
+            start: order[block[self.start as usize] as usize],
+        }
     }
 
     /// The start state, or [`DEAD`] when the language is empty.
@@ -253,6 +351,74 @@ impl ByteDfa {
         &self.table[at..at + self.class_count]
     }
 
+    /// Whether every plain character (a Unicode scalar value of U+0020 or above other than `"` and `\`, in
+    /// UTF-8) leads from `state` back to `state`, so that any text of plain characters does too.
+    ///
+    /// Cost: about 100 lookups for ASCII and a few hundred for the multi-byte lead/continuation ranges.
+    pub fn is_string_loop(&self, state: u32) -> bool {
+        let ascii = (0x20..0x80u8).filter(|&b| b != b'"' && b != b'\\');
+        for byte in ascii {
+            if self.next(state, byte) != state {
+                return false;
+            }
+        }
+        // Each UTF-8 shape: the lead byte range, then the range of each continuation byte.
+        const TAIL: (u8, u8) = (0x80, 0xBF);
+        type Shape = (u8, u8, &'static [(u8, u8)]);
+        let shapes: [Shape; 7] = [
+            (0xC2, 0xDF, &[TAIL]),
+            (0xE0, 0xE0, &[(0xA0, 0xBF), TAIL]),
+            (0xE1, 0xEC, &[TAIL, TAIL]),
+            (0xED, 0xED, &[(0x80, 0x9F), TAIL]),
+            (0xEE, 0xEF, &[TAIL, TAIL]),
+            (0xF0, 0xF0, &[(0x90, 0xBF), TAIL, TAIL]),
+            (0xF1, 0xF4, &[TAIL, TAIL, TAIL]),
+        ];
+        let mut current: Vec<u32> = Vec::new();
+        let mut next: Vec<u32> = Vec::new();
+        for (lead_lo, lead_hi, tails) in shapes {
+            // F4 allows only 80–8F next; handle it as its own shape below.
+            let lead_hi = if lead_lo == 0xF1 { 0xF3 } else { lead_hi };
+            current.clear();
+            for lead in lead_lo..=lead_hi {
+                current.push(self.next(state, lead));
+            }
+            if !self.follow(&mut current, &mut next, tails, state) {
+                return false;
+            }
+        }
+        current.clear();
+        current.push(self.next(state, 0xF4));
+        self.follow(&mut current, &mut next, &[(0x80, 0x8F), TAIL, TAIL], state)
+    }
+
+    /// Follows `tails` from the states in `current`; true when nothing dies and all end in `home`.
+    fn follow(
+        &self,
+        current: &mut Vec<u32>,
+        next: &mut Vec<u32>,
+        tails: &[(u8, u8)],
+        home: u32,
+    ) -> bool {
+        current.sort_unstable();
+        current.dedup();
+        for &(lo, hi) in tails {
+            next.clear();
+            for &state in current.iter() {
+                if state == DEAD {
+                    return false;
+                }
+                for byte in lo..=hi {
+                    next.push(self.next(state, byte));
+                }
+            }
+            next.sort_unstable();
+            next.dedup();
+            std::mem::swap(current, next);
+        }
+        current.iter().all(|&s| s == home)
+    }
+
     /// Byte → class map.
     #[inline]
     pub(crate) fn classes(&self) -> &[u8; 256] {
@@ -298,6 +464,16 @@ mod tests {
     }
 
     #[test]
+    fn equivalent_states_are_merged() {
+        // Two branches with the same remainder: a minimal DFA needs 4 states (start, after a|b, after x,
+        // after y) for `(ax|bx)y`.
+        let dfa = ByteDfa::build("(?:ax|bx)y", limits()).unwrap();
+        assert_eq!(dfa.len(), 4);
+        assert!(accepts(&dfa, b"axy") && accepts(&dfa, b"bxy") && !accepts(&dfa, b"axx"));
+        assert_eq!(dfa.next(dfa.start(), b'a'), dfa.next(dfa.start(), b'b'));
+    }
+
+    #[test]
     fn empty_language_has_no_start() {
         let dfa = ByteDfa::build("[a&&b]", limits()).unwrap();
         assert_eq!(dfa.start(), DEAD);
@@ -314,6 +490,22 @@ mod tests {
         let partial = dfa.walk(dfa.start(), &[0xE2, 0x98]);
         assert_ne!(partial, DEAD);
         assert!(!dfa.is_accepting(partial));
+    }
+
+    #[test]
+    fn string_body_loops_are_recognised() {
+        let dfa = ByteDfa::build(r#""(?:[^"\\\x00-\x1F]|\\["\\/bfnrt])*""#, limits()).unwrap();
+        let body = dfa.next(dfa.start(), b'"');
+        assert!(dfa.is_string_loop(body));
+        assert!(!dfa.is_string_loop(dfa.start()));
+        let escape = dfa.next(body, b'\\');
+        assert!(!dfa.is_string_loop(escape));
+        // A class missing one character is not a loop.
+        let dfa = ByteDfa::build(r#""[^"\\\x00-\x1Fé]*""#, limits()).unwrap();
+        assert!(!dfa.is_string_loop(dfa.next(dfa.start(), b'"')));
+        // Nor is a body without 4-byte characters.
+        let dfa = ByteDfa::build(r#""[^"\\\x00-\x1F\x{10000}-\x{10FFFF}]*""#, limits()).unwrap();
+        assert!(!dfa.is_string_loop(dfa.next(dfa.start(), b'"')));
     }
 
     #[test]

@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use super::dfa::{ByteDfa, DEAD};
 use super::mask::TokenMask;
-use super::trie::TokenTrie;
+use super::trie::{TokenTrie, VocabularyTries};
 use super::{CompileOptions, Constraint, Vocabulary, constraint_to_regex};
 use crate::error::{Error, Result};
 
@@ -95,12 +95,12 @@ impl TokenIndex {
                 reason: "the pattern matches no text at all".into(),
             });
         }
-        let trie = vocabulary.trie();
+        let tries = vocabulary.tries();
         let strip = vocabulary.strips_leading_space();
         let start = dfa.start();
 
         // First pass: discover the states tokens reach, and their masks.
-        let mut builder = Builder::new(&dfa, trie, vocabulary.len(), true);
+        let mut builder = Builder::new(&dfa, tries, vocabulary.len(), true);
         let initial = strip.then(|| builder.walk(start, true));
         if !strip {
             builder.discover(start);
@@ -154,7 +154,7 @@ impl TokenIndex {
             (walked, initial)
         } else {
             // Walk again the states that lead into a stuck state, leaving out tokens that end in one.
-            let mut builder = Builder::new(&dfa, trie, vocabulary.len(), false);
+            let mut builder = Builder::new(&dfa, tries, vocabulary.len(), false);
             builder.ends_allowed = Some(&can_finish);
             let mut again = |state: u32, first: bool, result: WalkResult| {
                 if result.successors.iter().any(|&s| !can_finish[s as usize]) {
@@ -298,7 +298,8 @@ impl TokenIndex {
 struct MaskStore {
     masks: Vec<TokenMask>,
     continues: Vec<bool>,
-    ids: HashMap<TokenMask, u32>,
+    /// Mask ids by a fast digest of their words (collisions are resolved by comparing the words).
+    ids: HashMap<u64, Vec<u32>>,
     bytes: usize,
     limit: usize,
 }
@@ -315,7 +316,17 @@ impl MaskStore {
     }
 
     fn intern(&mut self, mask: TokenMask, continues: bool) -> Result<u32> {
-        if let Some(&id) = self.ids.get(&mask) {
+        let digest = mask
+            .as_words()
+            .iter()
+            .fold(0x9E37_79B9_7F4A_7C15u64, |h, &w| {
+                (h ^ w).wrapping_mul(0x0100_0000_01B3).rotate_left(29)
+            });
+        if let Some(&id) = self
+            .ids
+            .get(&digest)
+            .and_then(|found| found.iter().find(|&&id| self.masks[id as usize] == mask))
+        {
             return Ok(id);
         }
         self.bytes += mask.memory_bytes();
@@ -331,7 +342,7 @@ impl MaskStore {
             });
         }
         let id = self.masks.len() as u32;
-        self.ids.insert(mask.clone(), id);
+        self.ids.entry(digest).or_default().push(id);
         self.masks.push(mask);
         self.continues.push(continues);
         Ok(id)
@@ -348,12 +359,14 @@ struct WalkResult {
 /// Walks the trie over a DFA, one state at a time, and (optionally) queues the states it discovers.
 struct Builder<'a> {
     dfa: &'a ByteDfa,
-    trie: &'a TokenTrie,
+    tries: &'a VocabularyTries,
     len: usize,
     stack: Vec<u32>,
     mark: Vec<u32>,
     epoch: u32,
     discovering: bool,
+    /// Per DFA state: 0 not yet known, 1 a string body, 2 not.
+    loops: Vec<u8>,
     /// When set, tokens may only end in these states.
     ends_allowed: Option<&'a [bool]>,
     seen: Vec<bool>,
@@ -362,15 +375,16 @@ struct Builder<'a> {
 }
 
 impl<'a> Builder<'a> {
-    fn new(dfa: &'a ByteDfa, trie: &'a TokenTrie, len: usize, discovering: bool) -> Self {
+    fn new(dfa: &'a ByteDfa, tries: &'a VocabularyTries, len: usize, discovering: bool) -> Self {
         Builder {
             dfa,
-            trie,
+            tries,
             len,
-            stack: vec![DEAD; trie.max_depth + 1],
+            stack: vec![DEAD; tries.full.max_depth + 1],
             mark: vec![0; dfa.len()],
             epoch: 0,
             discovering,
+            loops: vec![0; dfa.len()],
             ends_allowed: None,
             seen: vec![false; dfa.len()],
             queue: Vec::new(),
@@ -392,20 +406,94 @@ impl<'a> Builder<'a> {
     }
 
     /// Walks the trie from `state`; with `first`, a token's leading space is read as nothing.
+    ///
+    /// In a JSON string body (a state every plain character leads back to), the plain tokens are allowed
+    /// in bulk and only the trie of the other tokens is walked.
     fn walk(&mut self, state: u32, first: bool) -> WalkResult {
         self.epoch += 1;
-        let epoch = self.epoch;
         let mut mask = TokenMask::new(self.len);
         let mut allowed = 0;
         let mut successors = Vec::new();
-        let nodes = &self.trie.nodes;
-        let sorted = &self.trie.sorted;
+        let tries = self.tries;
+        let trie = if !first && tries.plain_count > 0 && self.is_loop(state) {
+            let plain_ok = self.ends_allowed.is_none_or(|ok| ok[state as usize]);
+            if plain_ok {
+                for (word, plain) in mask.words_mut().iter_mut().zip(&tries.plain) {
+                    *word |= plain;
+                }
+                allowed += tries.plain_count;
+                self.note_successor(state, &mut successors);
+            }
+            &tries.rest
+        } else {
+            &tries.full
+        };
+        self.walk_trie(
+            trie,
+            0,
+            state,
+            first,
+            &mut mask,
+            &mut allowed,
+            &mut successors,
+        );
+        WalkResult {
+            mask,
+            allowed,
+            successors,
+        }
+    }
+
+    fn note_successor(&mut self, next: u32, successors: &mut Vec<u32>) {
+        if self.mark[next as usize] != self.epoch {
+            self.mark[next as usize] = self.epoch;
+            successors.push(next);
+            if self.discovering && !self.seen[next as usize] {
+                self.seen[next as usize] = true;
+                self.queue.push(next);
+            }
+        }
+    }
+
+    /// Whether `state` is a string body (cached).
+    fn is_loop(&mut self, state: u32) -> bool {
+        match self.loops[state as usize] {
+            0 => {
+                let yes = self.dfa.is_string_loop(state);
+                self.loops[state as usize] = if yes { 1 } else { 2 };
+                yes
+            }
+            flag => flag == 1,
+        }
+    }
+
+    /// Walks `trie` from `state` (all of it when `from == 0`, else the subtree at node `from`, which must
+    /// have depth 1). In the full trie, a first byte that enters a string body allows the tokens whose
+    /// remaining bytes are plain in bulk and walks only the others.
+    #[allow(clippy::too_many_arguments)]
+    fn walk_trie(
+        &mut self,
+        trie: &TokenTrie,
+        from: usize,
+        state: u32,
+        first: bool,
+        mask: &mut TokenMask,
+        allowed: &mut usize,
+        successors: &mut Vec<u32>,
+    ) {
+        let tries = self.tries;
+        let bulk = std::ptr::eq(trie, &tries.full) && !first && tries.plain_count > 0;
+        let nodes = &trie.nodes;
+        let sorted = &trie.sorted;
         let classes = self.dfa.classes();
         self.stack[0] = state;
-        let real = nodes.len() - 1;
-        let words = mask.words_mut();
-        let mut i = 0;
-        while i < real {
+        let end = if from == 0 {
+            nodes.len() - 1
+        } else {
+            nodes[from].skip as usize
+        };
+        let mut i = from;
+        while i < end {
             let node = nodes[i];
             let parent = self.stack[node.depth as usize - 1];
             let next = if first && node.depth == 1 && node.byte == b' ' {
@@ -417,29 +505,44 @@ impl<'a> Builder<'a> {
                 i = node.skip as usize;
                 continue;
             }
+            if bulk && node.depth == 1 && self.is_loop(next) {
+                let (lo, hi) = tries.tail_ranges[node.byte as usize];
+                if lo < hi && self.ends_allowed.is_none_or(|ok| ok[next as usize]) {
+                    let words = mask.words_mut();
+                    for &token in &tries.tail_plain[lo as usize..hi as usize] {
+                        words[token as usize / 64] |= 1 << (token % 64);
+                    }
+                    *allowed += (hi - lo) as usize;
+                    self.note_successor(next, successors);
+                }
+                let child = tries.tail_rest_child[node.byte as usize];
+                if child != u32::MAX {
+                    self.walk_trie(
+                        &tries.tail_rest,
+                        child as usize,
+                        state,
+                        false,
+                        mask,
+                        allowed,
+                        successors,
+                    );
+                }
+                self.stack[0] = state;
+                i = node.skip as usize;
+                continue;
+            }
             self.stack[node.depth as usize] = next;
             let lo = node.tokens as usize;
             let hi = nodes[i + 1].tokens as usize;
             if lo < hi && self.ends_allowed.is_none_or(|ok| ok[next as usize]) {
+                let words = mask.words_mut();
                 for &token in &sorted[lo..hi] {
                     words[token as usize / 64] |= 1 << (token % 64);
                 }
-                allowed += hi - lo;
-                if self.mark[next as usize] != epoch {
-                    self.mark[next as usize] = epoch;
-                    successors.push(next);
-                    if self.discovering && !self.seen[next as usize] {
-                        self.seen[next as usize] = true;
-                        self.queue.push(next);
-                    }
-                }
+                *allowed += hi - lo;
+                self.note_successor(next, successors);
             }
             i += 1;
-        }
-        WalkResult {
-            mask,
-            allowed,
-            successors,
         }
     }
 }

@@ -315,6 +315,60 @@ impl Reference {
     }
 }
 
+/// The string-body shortcut (plain tokens in bulk) agrees with the reference on every reachable state.
+#[test]
+fn string_bodies_match_the_reference() {
+    let pattern = r#"\["(?:[^"\\\x00-\x1F]|\\["\\/bfnrt]|\\u[0-9a-f]{4})*"(?:,"x")?\]"#;
+    let tokens: Vec<Option<Vec<u8>>> = [
+        &b"ab"[..],
+        b"[\"",
+        b"\"]",
+        b"\",\"",
+        b"\\",
+        b"\\u00",
+        b"e9",
+        b"\\n",
+        b"x",
+        "é".as_bytes(),
+        &[0xC3],
+        &[0xA9],
+        b"\"",
+        b"]",
+        b" ",
+        b"\n",
+        b"a\"",
+        b"\"ab",
+        b"nab",
+        b"n\\",
+        b"n\"]",
+        b"[\"\xC3",
+    ]
+    .iter()
+    .map(|t| Some(t.to_vec()))
+    .chain([None])
+    .collect();
+    let eos = tokens.len() as u32 - 1;
+    let v = Arc::new(Vocabulary::new(tokens, vec![eos]).unwrap());
+    let reference = Reference::new(pattern, &v);
+    let idx = index(pattern, &v);
+    // Breadth-first over (guide, reference state) pairs.
+    let mut todo = vec![(Guide::new(idx), reference.start())];
+    let mut seen = HashSet::new();
+    while let Some((guide, state)) = todo.pop() {
+        if !seen.insert(state) {
+            continue;
+        }
+        let expected = reference.allowed(state);
+        assert_eq!(allowed(&guide), expected);
+        for token in expected.into_iter().filter(|&t| t != eos) {
+            let mut next = guide.clone();
+            next.advance(token).unwrap();
+            todo.push((next, reference.walk_token(state, token).unwrap()));
+        }
+    }
+    assert!(seen.len() > 5);
+}
+
 fn regex_strategy() -> impl Strategy<Value = String> {
     let leaf = prop_oneof![
         Just("a".to_string()),
@@ -323,6 +377,9 @@ fn regex_strategy() -> impl Strategy<Value = String> {
         Just("é".to_string()),
         Just("[ab]".to_string()),
         Just("[^a]".to_string()),
+        Just(r#"[^"\\\x00-\x1F]"#.to_string()),
+        Just(r#"""#.to_string()),
+        Just(r"\\".to_string()),
     ];
     leaf.prop_recursive(4, 24, 3, |inner| {
         prop_oneof![
@@ -344,6 +401,8 @@ fn token_strategy() -> impl Strategy<Value = Vec<u8>> {
             Just(b'd'),
             Just(0xC3u8),
             Just(0xA9u8),
+            Just(b'"'),
+            Just(b'\\'),
         ],
         1..4,
     )

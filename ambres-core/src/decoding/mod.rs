@@ -63,22 +63,17 @@ pub enum Constraint {
 }
 
 /// Whitespace allowed between JSON tokens in schema-generated regexes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[non_exhaustive]
 pub enum Whitespace {
     /// No whitespace at all: `{"a":1}`. The default: a model cannot loop on spaces.
+    #[default]
     Compact,
     /// Up to `max` whitespace characters (space, `\n`, `\t`, `\r`) between tokens.
     Bounded {
         /// The most whitespace characters in one run.
         max: u8,
     },
-}
-
-impl Default for Whitespace {
-    fn default() -> Self {
-        Whitespace::Compact
-    }
 }
 
 /// How constraints are compiled, with the resource limits of every stage.

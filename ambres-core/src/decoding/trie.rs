@@ -26,13 +26,99 @@ pub(crate) struct TokenTrie {
     pub max_depth: usize,
 }
 
-impl TokenTrie {
-    pub fn new(vocabulary: &Vocabulary) -> TokenTrie {
-        let mut sorted: Vec<u32> = (0..vocabulary.len() as u32)
+/// The tries an index build walks: all text tokens, and the split used for JSON string bodies.
+///
+/// A *plain* token is complete UTF-8 text without `"`, `\` or control characters (below U+0020): inside
+/// a JSON string body every plain token leads back to the body state, so a body state's mask is the plain
+/// set plus what a walk of the (much smaller) `rest` trie finds.
+#[derive(Clone, Debug)]
+pub(crate) struct VocabularyTries {
+    pub full: TokenTrie,
+    /// Bitset of the plain tokens.
+    pub plain: Vec<u64>,
+    pub plain_count: usize,
+    /// The trie of the text tokens that are not plain.
+    pub rest: TokenTrie,
+    /// Tokens whose bytes after the first are plain, sorted by bytes; `tail_ranges[b]` is the range of
+    /// those starting with byte `b`. Used when the first byte of a token enters a string body.
+    pub tail_plain: Vec<u32>,
+    pub tail_ranges: Vec<(u32, u32)>,
+    /// The trie of the other tokens, and the node of each first byte in it (`u32::MAX`: none).
+    pub tail_rest: TokenTrie,
+    pub tail_rest_child: Vec<u32>,
+}
+
+impl VocabularyTries {
+    pub fn new(vocabulary: &Vocabulary) -> Self {
+        let text: Vec<u32> = (0..vocabulary.len() as u32)
             .filter(|&id| {
                 !vocabulary.is_eos(id) && vocabulary.token_bytes(id).is_some_and(|b| !b.is_empty())
             })
             .collect();
+        let bytes = |id: u32| vocabulary.token_bytes(id).unwrap_or_default();
+        let mut plain = vec![0u64; vocabulary.len().div_ceil(64)];
+        let mut plain_count = 0;
+        let mut rest = Vec::new();
+        let mut tail_rest = Vec::new();
+        for &id in &text {
+            let token = bytes(id);
+            if is_plain(token) {
+                plain[id as usize / 64] |= 1 << (id % 64);
+                plain_count += 1;
+            } else {
+                rest.push(id);
+            }
+            if !is_plain(&token[1..]) {
+                tail_rest.push(id);
+            }
+        }
+        let full = TokenTrie::new(vocabulary, text);
+        // `full.sorted` is in byte order; keep that order for the tail-plain tokens.
+        let is_tail_plain = |id: u32| is_plain(&bytes(id)[1..]);
+        let tail_plain: Vec<u32> = full
+            .sorted
+            .iter()
+            .copied()
+            .filter(|&id| is_tail_plain(id))
+            .collect();
+        let mut tail_ranges = vec![(0u32, 0u32); 256];
+        let mut at = 0;
+        while at < tail_plain.len() {
+            let first = bytes(tail_plain[at])[0];
+            let start = at;
+            while at < tail_plain.len() && bytes(tail_plain[at])[0] == first {
+                at += 1;
+            }
+            tail_ranges[first as usize] = (start as u32, at as u32);
+        }
+        let tail_rest = TokenTrie::new(vocabulary, tail_rest);
+        let mut tail_rest_child = vec![u32::MAX; 256];
+        for (index, node) in tail_rest.nodes.iter().enumerate() {
+            if node.depth == 1 {
+                tail_rest_child[node.byte as usize] = index as u32;
+            }
+        }
+        VocabularyTries {
+            full,
+            plain,
+            plain_count,
+            rest: TokenTrie::new(vocabulary, rest),
+            tail_plain,
+            tail_ranges,
+            tail_rest,
+            tail_rest_child,
+        }
+    }
+}
+
+/// Complete UTF-8 without `"`, `\` or characters below U+0020.
+fn is_plain(bytes: &[u8]) -> bool {
+    std::str::from_utf8(bytes).is_ok_and(|s| s.chars().all(|c| c >= ' ' && c != '"' && c != '\\'))
+}
+
+impl TokenTrie {
+    /// The trie of `ids` (text tokens with non-empty bytes).
+    pub fn new(vocabulary: &Vocabulary, mut sorted: Vec<u32>) -> TokenTrie {
         let text = |id: u32| vocabulary.token_bytes(id).unwrap_or_default();
         sorted.sort_unstable_by(|&a, &b| text(a).cmp(text(b)).then(a.cmp(&b)));
         // Tokens longer than u16::MAX bytes cannot be represented; none exist in practice, and
@@ -81,6 +167,7 @@ impl TokenTrie {
     }
 
     /// Number of real nodes (without the sentinel).
+    #[cfg(test)]
     pub fn node_count(&self) -> usize {
         self.nodes.len() - 1
     }
@@ -101,7 +188,7 @@ mod tests {
     #[test]
     fn preorder_layout_spells_every_token() {
         let v = vocab(&["ab", "a", "abc", "b", "ab", "ba", "c"]);
-        let trie = TokenTrie::new(&v);
+        let trie = VocabularyTries::new(&v).full;
         assert_eq!(trie.node_count(), 6); // a, ab, abc, b, ba, c
         let mut path: Vec<u8> = Vec::new();
         let mut found: Vec<(Vec<u8>, u32)> = Vec::new();
@@ -133,7 +220,32 @@ mod tests {
     fn eos_and_empty_tokens_are_left_out() {
         let v =
             Vocabulary::new(vec![Some(b"x".to_vec()), Some(Vec::new()), None], vec![2]).unwrap();
-        let trie = TokenTrie::new(&v);
+        let trie = VocabularyTries::new(&v).full;
         assert_eq!(trie.sorted, vec![0]);
+    }
+
+    #[test]
+    fn plain_tokens_are_split_off() {
+        let tokens: Vec<Option<Vec<u8>>> = [
+            &b"ab"[..],
+            b"a\"",
+            "é".as_bytes(),
+            &[0xC3],
+            b"x\n",
+            b"\\",
+            b" z",
+        ]
+        .iter()
+        .map(|t| Some(t.to_vec()))
+        .chain([None])
+        .collect();
+        let v = Vocabulary::new(tokens, vec![7]).unwrap();
+        let tries = VocabularyTries::new(&v);
+        let plain: Vec<u32> = (0..8).filter(|&id| tries.plain[0] >> id & 1 == 1).collect();
+        assert_eq!(plain, vec![0, 2, 6]);
+        assert_eq!(tries.plain_count, 3);
+        let mut rest = tries.rest.sorted.clone();
+        rest.sort();
+        assert_eq!(rest, vec![1, 3, 4, 5]);
     }
 }

@@ -9,7 +9,7 @@ use std::sync::{Arc, OnceLock};
 use base64::Engine;
 use serde_json::Value;
 
-use super::trie::TokenTrie;
+use super::trie::VocabularyTries;
 use crate::error::{Error, Result};
 
 /// Names of special tokens taken as end-of-sequence by [`Vocabulary::from_tokenizer_json`].
@@ -43,7 +43,7 @@ pub struct Vocabulary {
     eos: Vec<u32>,
     strip_leading_space: bool,
     fingerprint: u64,
-    trie: Arc<OnceLock<TokenTrie>>,
+    tries: Arc<OnceLock<VocabularyTries>>,
 }
 
 const NO_TEXT: (u32, u32) = (u32::MAX, 0);
@@ -125,7 +125,7 @@ impl Vocabulary {
             eos,
             strip_leading_space: false,
             fingerprint: 0,
-            trie: Arc::new(OnceLock::new()),
+            tries: Arc::new(OnceLock::new()),
         };
         vocabulary.fingerprint = vocabulary.compute_fingerprint();
         Ok(vocabulary)
@@ -317,10 +317,10 @@ impl Vocabulary {
             }
             tokens[at] = Some(bytes);
         }
-        if let Some(&top) = eos.iter().max() {
-            if tokens.len() <= top as usize {
-                tokens.resize(top as usize + 1, None);
-            }
+        if let Some(&top) = eos.iter().max()
+            && tokens.len() <= top as usize
+        {
+            tokens.resize(top as usize + 1, None);
         }
         Vocabulary::new(tokens, eos.to_vec())
     }
@@ -404,9 +404,9 @@ impl Vocabulary {
         self.fingerprint
     }
 
-    /// The token trie, built on first use and shared by clones.
-    pub(crate) fn trie(&self) -> &TokenTrie {
-        self.trie.get_or_init(|| TokenTrie::new(self))
+    /// The token tries, built on first use and shared by clones.
+    pub(crate) fn tries(&self) -> &VocabularyTries {
+        self.tries.get_or_init(|| VocabularyTries::new(self))
     }
 
     fn compute_fingerprint(&self) -> u64 {
@@ -489,17 +489,13 @@ fn strips_leading_space(decoder: &Value) -> bool {
 
 /// `▁` → space, `<0xNN>` → byte `NN` (when byte fallback is on), else UTF-8.
 fn sentencepiece_bytes(piece: &str, byte_fallback: bool) -> Vec<u8> {
-    if byte_fallback {
-        if let Some(hex) = piece
-            .strip_prefix("<0x")
-            .and_then(|rest| rest.strip_suffix('>'))
-        {
-            if hex.len() == 2 {
-                if let Ok(byte) = u8::from_str_radix(hex, 16) {
-                    return vec![byte];
-                }
-            }
-        }
+    let byte = piece
+        .strip_prefix("<0x")
+        .and_then(|rest| rest.strip_suffix('>'))
+        .filter(|hex| byte_fallback && hex.len() == 2)
+        .and_then(|hex| u8::from_str_radix(hex, 16).ok());
+    if let Some(byte) = byte {
+        return vec![byte];
     }
     piece.replace('\u{2581}', " ").into_bytes()
 }
