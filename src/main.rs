@@ -24,6 +24,8 @@ enum Command {
     Dataset(cli::dataset::DatasetArgs),
     /// Evaluate a backend on a dataset split (IoU, precision/recall/F1, resolution, point accuracy).
     Eval(Box<cli::eval::EvalArgs>),
+    /// Compile a JSON Schema into a token index, or check instances against it token by token.
+    Schema(cli::schema::SchemaArgs),
     // Each subcommand lives in its own module under src/cli/.
 }
 
@@ -35,6 +37,7 @@ fn main() -> ExitCode {
         Command::Ask(args) => cli::ask::run(args),
         Command::Dataset(args) => cli::dataset::run(args),
         Command::Eval(args) => cli::eval::run(*args),
+        Command::Schema(args) => cli::schema::run(args),
     };
     match result {
         Ok(code) => code,

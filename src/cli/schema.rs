@@ -1,0 +1,167 @@
+//! `ambres schema compile|check`: compile a JSON Schema into a token index, and check instances against it
+//! token by token, as a model would produce them.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use ambres_core::Error;
+use ambres_core::decoding::{CompileOptions, Constraint, Guide, TokenIndex, Vocabulary};
+use anyhow::Context;
+use clap::{Args, Subcommand};
+
+use super::CliError;
+
+/// Compile JSON Schemas into token indexes and check instances against them.
+#[derive(Debug, Args)]
+pub struct SchemaArgs {
+    #[command(subcommand)]
+    command: SchemaCommand,
+}
+
+#[derive(Debug, Subcommand)]
+enum SchemaCommand {
+    /// Compile SCHEMA and print the index statistics as one JSON object.
+    Compile {
+        /// The JSON Schema file.
+        schema: PathBuf,
+        /// A Hugging Face tokenizer.json (default: the built-in byte-level vocabulary).
+        #[arg(long)]
+        tokenizer: Option<PathBuf>,
+    },
+    /// Walk each instance's exact text (one trailing newline stripped) token by token through a guide and
+    /// print `accepted PATH` or `rejected PATH`.
+    Check {
+        /// The JSON Schema file.
+        schema: PathBuf,
+        /// Instance files.
+        #[arg(required = true)]
+        instances: Vec<PathBuf>,
+        /// A Hugging Face tokenizer.json: its own encoding of each text is walked (default: bytes).
+        #[arg(long)]
+        tokenizer: Option<PathBuf>,
+    },
+}
+
+/// Runs `ambres schema …`.
+pub fn run(args: SchemaArgs) -> Result<ExitCode, CliError> {
+    match args.command {
+        SchemaCommand::Compile { schema, tokenizer } => compile(&schema, tokenizer.as_deref()),
+        SchemaCommand::Check {
+            schema,
+            instances,
+            tokenizer,
+        } => check(&schema, &instances, tokenizer.as_deref()),
+    }
+}
+
+/// How texts become token ids: the tokenizer's own encoding, or one id per byte.
+enum Encoder {
+    Bytes,
+    Tokenizer(Box<tokenizers::Tokenizer>),
+}
+
+impl Encoder {
+    fn encode(&self, text: &[u8]) -> anyhow::Result<Vec<u32>> {
+        match self {
+            Encoder::Bytes => Ok(text.iter().map(|&b| b as u32).collect()),
+            Encoder::Tokenizer(tokenizer) => {
+                let text = std::str::from_utf8(text).context("the instance is not UTF-8")?;
+                let encoding = tokenizer
+                    .encode(text, false)
+                    .map_err(|err| anyhow::anyhow!("tokenizer: {err}"))?;
+                Ok(encoding.get_ids().to_vec())
+            }
+        }
+    }
+}
+
+fn load_vocabulary(tokenizer: Option<&Path>) -> anyhow::Result<(Arc<Vocabulary>, Encoder)> {
+    let Some(path) = tokenizer else {
+        return Ok((Arc::new(Vocabulary::byte_level()), Encoder::Bytes));
+    };
+    let vocabulary = Vocabulary::from_tokenizer_json_path(path)
+        .with_context(|| format!("reading the vocabulary of {}", path.display()))?;
+    let encoder = tokenizers::Tokenizer::from_file(path)
+        .map_err(|err| anyhow::anyhow!("loading tokenizer {}: {err}", path.display()))?;
+    Ok((Arc::new(vocabulary), Encoder::Tokenizer(Box::new(encoder))))
+}
+
+/// Reads and compiles the schema; a schema the engine refuses is exit code 2.
+fn build_index(schema: &Path, vocabulary: &Arc<Vocabulary>) -> Result<TokenIndex, CliError> {
+    let text =
+        std::fs::read_to_string(schema).with_context(|| format!("reading {}", schema.display()))?;
+    let value: serde_json::Value = serde_json::from_str(&text).map_err(|err| {
+        refused(
+            Error::InvalidSchema {
+                pointer: String::new(),
+                reason: format!("not JSON: {err}"),
+            },
+            schema,
+        )
+    })?;
+    TokenIndex::build(
+        &Constraint::JsonSchema(value),
+        vocabulary,
+        &CompileOptions::default(),
+    )
+    .map_err(|err| refused(err, schema))
+}
+
+fn refused(error: Error, schema: &Path) -> CliError {
+    CliError {
+        code: 2,
+        error: anyhow::Error::new(error).context(format!("schema {} refused", schema.display())),
+    }
+}
+
+fn compile(schema: &Path, tokenizer: Option<&Path>) -> Result<ExitCode, CliError> {
+    let (vocabulary, _) = load_vocabulary(tokenizer)?;
+    let index = build_index(schema, &vocabulary)?;
+    let mut stats = serde_json::to_value(index.stats()).context("serialising the statistics")?;
+    if let Some(object) = stats.as_object_mut() {
+        object.insert("vocabulary_size".into(), vocabulary.len().into());
+    }
+    println!("{stats}");
+    Ok(ExitCode::SUCCESS)
+}
+
+fn check(
+    schema: &Path,
+    instances: &[PathBuf],
+    tokenizer: Option<&Path>,
+) -> Result<ExitCode, CliError> {
+    let (vocabulary, encoder) = load_vocabulary(tokenizer)?;
+    let index = Arc::new(build_index(schema, &vocabulary)?);
+    let mut guide = Guide::new(index);
+    for path in instances {
+        let mut text =
+            std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        if text.ends_with(b"\n") {
+            text.pop();
+            if text.ends_with(b"\r") {
+                text.pop();
+            }
+        }
+        let tokens = encoder.encode(&text)?;
+        guide.reset();
+        let verdict = if accepts(&mut guide, &tokens) {
+            "accepted"
+        } else {
+            "rejected"
+        };
+        println!("{verdict} {}", path.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Whether every token is allowed in turn and EOS is allowed at the end.
+fn accepts(guide: &mut Guide, tokens: &[u32]) -> bool {
+    for &token in tokens {
+        if guide.advance(token).is_err() {
+            return false;
+        }
+    }
+    let eos = guide.index().vocabulary().eos_ids()[0];
+    guide.allows(eos)
+}
