@@ -46,8 +46,12 @@ fuzz_target!(|data: &[u8]| {
     let mut text = Vec::new();
     for _ in 0..256 {
         if guide.is_accepting() {
-            serde_json::from_slice::<serde_json::Value>(&text)
-                .unwrap_or_else(|e| panic!("accepted text is not JSON: {:?}: {e}", String::from_utf8_lossy(&text)));
+            serde_json::from_slice::<serde_json::Value>(&text).unwrap_or_else(|e| {
+                panic!(
+                    "accepted text is not JSON: {:?}: {e}",
+                    String::from_utf8_lossy(&text)
+                )
+            });
             return;
         }
         let Some(token) = guide.mask().iter_ones().filter(|&t| t < 256).last() else {
