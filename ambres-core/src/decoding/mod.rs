@@ -28,7 +28,7 @@
 //! # Limits
 //!
 //! Every stage is bounded by a [`CompileOptions`] limit with a documented default; going over one is
-//! [`Error::LimitExceeded`](crate::Error::LimitExceeded) naming it.
+//! [`Error::LimitExceeded`] naming it.
 
 mod cache;
 mod dfa;
