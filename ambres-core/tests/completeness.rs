@@ -247,3 +247,52 @@ fn tiktoken_cl100k() {
     let bpe = tiktoken_rs::cl100k_base().unwrap();
     check_vocabulary("cl100k", vocabulary, &|text| bpe.encode_ordinary(text));
 }
+
+/// Llama 3 (byte-level BPE, 128k) and Gemma 3 (SentencePiece-style without a prepended space, 262k): the
+/// vocabulary spells the tokenizer's encodings exactly, EOS ids come from the special tokens, and the
+/// AmbRes schemas accept the canonical encodings.
+#[test]
+fn llama3_and_gemma3_vocabularies() {
+    let llama = ambres_test_support::require_fixture!("tokenizers/llama3/tokenizer.json");
+    let gemma = ambres_test_support::require_fixture!("tokenizers/gemma3/tokenizer.json");
+    for (label, path, eos, len) in [
+        ("llama3", llama, vec![128_001, 128_009], 128_256),
+        ("gemma3", gemma, vec![1, 106], 262_145),
+    ] {
+        let vocabulary = Vocabulary::from_tokenizer_json_path(&path).unwrap();
+        assert_eq!(vocabulary.len(), len, "{label}");
+        for id in eos {
+            assert!(vocabulary.is_eos(id), "{label}: {id} should be EOS");
+            assert_eq!(vocabulary.token_bytes(id), None);
+        }
+        assert!(!vocabulary.strips_leading_space(), "{label}");
+        let encode = hf_encoder(&path);
+        let vocabulary = Arc::new(vocabulary);
+        let schema: Value =
+            serde_json::from_str(include_str!("../../schemas/ambiguity.schema.json")).unwrap();
+        let index = decoding::compile(
+            &Constraint::JsonSchema(schema),
+            &vocabulary,
+            &CompileOptions::default(),
+        )
+        .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..INSTANCES {
+            let text = serde_json::to_string(&json!({
+                "task_ambiguous": rng.random_bool(0.5),
+                "explanation": pick_string(&mut rng),
+                "clarifying_question": pick_string(&mut rng),
+            }))
+            .unwrap();
+            let tokens = encode(&text);
+            assert_eq!(
+                vocabulary.decode(&tokens),
+                text.as_bytes(),
+                "{label}: {text}"
+            );
+            if let Err(err) = walk(&index, &tokens) {
+                panic!("{label}: canonical encoding of {text} refused at {err}");
+            }
+        }
+    }
+}

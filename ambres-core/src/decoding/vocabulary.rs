@@ -145,7 +145,7 @@ impl Vocabulary {
     /// - SentencePiece style (Mistral, Llama 2, Gemma: a decoder that replaces `▁` with a space, or
     ///   `byte_fallback`): `▁` is a space and `<0xNN>` is the byte `NN`; everything else is its UTF-8.
     /// - Added tokens marked `special` (`<|im_end|>`, `<s>`, …) have no text; other added tokens emit their
-    ///   content.
+    ///   content (with `▁` read as a space in SentencePiece-style vocabularies).
     /// - EOS ids: the special added tokens named in [`EOS_TOKEN_NAMES`]; none found is an error (use
     ///   [`Vocabulary::with_eos`] on a vocabulary built another way to choose them yourself).
     /// - When the decoder strips one leading space (`Strip` with `start ≥ 1`, or a `Metaspace` decoder that
@@ -259,8 +259,11 @@ impl Vocabulary {
                 if EOS_TOKEN_NAMES.contains(&content) {
                     eos.push(id as u32);
                 }
-            } else {
+            } else if byte_level {
                 tokens[id as usize] = Some(content.as_bytes().to_vec());
+            } else {
+                // The decoder's `▁` → space replacement applies to added tokens too (Gemma's runs of `▁`).
+                tokens[id as usize] = Some(content.replace('\u{2581}', " ").into_bytes());
             }
         }
         if eos.is_empty() {
@@ -609,9 +612,11 @@ mod tests {
                  {"type": "Strip", "content": " ", "start": 1, "stop": 0}]}"#,
             r#"{"id": 0, "content": "<unk>", "special": true},
                {"id": 1, "content": "<s>", "special": true},
-               {"id": 2, "content": "</s>", "special": true}"#,
+               {"id": 2, "content": "</s>", "special": true},
+               {"id": 6, "content": "▁▁", "special": false}"#,
         );
         let v = Vocabulary::from_tokenizer_json(json.as_bytes()).unwrap();
+        assert_eq!(v.token_bytes(6), Some(&b"  "[..]));
         assert_eq!(v.token_bytes(3), Some(&b"\n"[..]));
         assert_eq!(v.token_bytes(4), Some(&b" {"[..]));
         assert_eq!(v.token_bytes(0), None);
