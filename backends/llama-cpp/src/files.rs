@@ -125,13 +125,13 @@ impl GgufHeader {
         if self.u32("clip.has_vision_encoder") == Some(0) {
             return Err(self.error("this projector has no vision encoder"));
         }
-        if let Some(dim) = self.u32("clip.vision.projection_dim") {
-            if i64::from(dim) != i64::from(n_embd) {
-                return Err(self.error(format!(
-                    "projector does not match the text model: it projects to width {dim}, the text model's \
-                     embedding width is {n_embd}"
-                )));
-            }
+        if let Some(dim) = self.u32("clip.vision.projection_dim")
+            && i64::from(dim) != i64::from(n_embd)
+        {
+            return Err(self.error(format!(
+                "projector does not match the text model: it projects to width {dim}, the text model's \
+                 embedding width is {n_embd}"
+            )));
         }
         Ok(())
     }
