@@ -22,7 +22,7 @@
 //! | `anyOf` | alternation (distributed over sibling keywords) |
 //! | `oneOf` | as `anyOf`, only when the branches are provably disjoint (types, constant values, or a required discriminator property with constant values); otherwise refused |
 //! | `allOf` | merged into one schema (properties, items, bounds, …), never concatenated |
-//! | `minimum`, `maximum`, `exclusiveMinimum`, `exclusiveMaximum` | exact for integers (bounded or half-bounded); for `number` only integral bounds (see below) |
+//! | `minimum`, `maximum`, `exclusiveMinimum`, `exclusiveMaximum` | exact for integers (bounded or half-bounded); for `number`, bounds with at most 6 fraction digits (see below) |
 //!
 //! Annotations that do not change validity are ignored: `title`, `description`, `$schema`, `$comment`,
 //! `examples`, `default`, `deprecated`, `readOnly`, `writeOnly`, `contentMediaType`, `contentEncoding`,
@@ -40,8 +40,8 @@
 //!
 //! - Numbers: the integer part has at most 16 digits (19 for `integer`) and exponents at most 292, so every
 //!   number fits an `f64` (`serde_json` refuses larger ones). Bounded `number`s have no exponent and at most 6
-//!   fraction digits, and need integral bounds (exclusive ones within ±10⁹) so that `f64` rounding cannot
-//!   move a value across a bound; other `number` bounds are refused.
+//!   fraction digits, and their bounds at most 6 fraction digits (exclusive ones within ±10⁹), so that `f64`
+//!   rounding cannot move a value across a bound; other `number` bounds are refused.
 //! - Untyped values (`true`, `{}`, absent `items`) nest at most [`SchemaOptions::any_value_depth`] levels.
 //! - `date` is RFC 3339 `full-date` with real month lengths and leap years (years 0001–9999); `time` is
 //!   `HH:MM:SS[.fraction](Z|±HH:MM)` without leap seconds and in upper case; `date-time` joins them with `T`;

@@ -15,9 +15,12 @@ pub(super) const INTEGER: &str = "-?(?:0|[1-9][0-9]{0,18})";
 /// Any `number`: at most 16 integer digits and exponents up to 292, so the value is below `f64::MAX`.
 pub(super) const NUMBER: &str = r"-?(?:0|[1-9][0-9]{0,15})(?:\.[0-9]+)?(?:[eE][+-]?(?:[0-9]{1,2}|[01][0-9]{2}|2[0-8][0-9]|29[0-2]))?";
 
-/// The fraction of a bounded non-integral number: 1 to 6 digits, the last non-zero, so the value stays at
-/// least 10⁻⁶ away from both neighbouring integers (and `f64` rounding cannot reach them).
-const FRACTION: &str = r"\.[0-9]{0,5}[1-9]";
+/// Most fraction digits of a bounded `number` and of its bounds: two such values near a bound within ±10⁹
+/// differ by at least 10⁻⁶, far more than `f64` rounding, so comparisons come out the same in `f64`.
+const FRACTION_DIGITS: usize = 6;
+
+/// 10^FRACTION_DIGITS.
+const SCALE: i128 = 1_000_000;
 
 /// Largest exclusive bound of a `number` (keeps a 10⁻⁶ step distinguishable in an `f64`).
 const EXCLUSIVE_LIMIT: i128 = 1_000_000_000;
@@ -72,16 +75,19 @@ fn float_bound(b: &Bound) -> Result<f64> {
 
 /// The regex of `number` values within `lower` and `upper`; `None` when the range is empty.
 ///
-/// Bounds must be integral (others are refused); exclusive ones within ±10⁹.
+/// Bounds must have at most 6 fraction digits (exclusive ones within ±10⁹); others are refused. Values are
+/// written without exponent, with at most 16 integer and 6 fraction digits: `N / 10^k` for each fraction
+/// length `k`, where the bounds become exact integer bounds on `N`.
 pub(super) fn number(lower: &[Bound], upper: &[Bound]) -> Result<Option<String>> {
     if lower.is_empty() && upper.is_empty() {
         return Ok(Some(NUMBER.to_string()));
     }
+    // (bound × 10⁶, exclusive)
     let tightest = |bounds: &[Bound], lower: bool| -> Result<Option<(i128, bool)>> {
         let mut best: Option<(i128, bool)> = None;
         for b in bounds {
-            let v = integral(b.value).ok_or_else(|| unsupported(b.keyword, &b.pointer))?;
-            if b.exclusive && v.abs() > EXCLUSIVE_LIMIT {
+            let v = scaled(b).ok_or_else(|| unsupported(b.keyword, &b.pointer))?;
+            if b.exclusive && v.abs() > EXCLUSIVE_LIMIT * SCALE {
                 return Err(unsupported(b.keyword, &b.pointer));
             }
             best = Some(match best {
@@ -96,33 +102,161 @@ pub(super) fn number(lower: &[Bound], upper: &[Bound]) -> Result<Option<String>>
     let lo = tightest(lower, true)?;
     let hi = tightest(upper, false)?;
     let mut parts = Vec::new();
-    // Integral values.
-    let lo_int = lo.map(|(v, e)| v + i128::from(e));
-    let hi_int = hi.map(|(v, e)| v - i128::from(e));
-    if let Some(r) = integer_range(lo_int, hi_int) {
-        parts.push(r);
-    }
-    let lo_v = lo.map(|(v, _)| v);
-    let hi_v = hi.map(|(v, _)| v);
-    // Positive non-integral values I.F lie in (I, I+1): need lo <= I and I + 1 <= hi.
-    let pos_lo = lo_v.unwrap_or(0).max(0);
-    let pos_hi = hi_v.map(|h| h - 1);
-    if pos_hi.is_none_or(|h| h >= pos_lo) {
-        parts.push(format!(
-            "{}{FRACTION}",
-            nat_range(pos_lo as u128, pos_hi.map(|h| h as u128))
-        ));
-    }
-    // Negative ones -I.F lie in (-I-1, -I): need lo <= -I-1 and -I <= hi.
-    let neg_lo = hi_v.map_or(0, |h| (-h).max(0));
-    let neg_hi = lo_v.map(|l| -l - 1);
-    if neg_hi.is_none_or(|h| h >= neg_lo) {
-        parts.push(format!(
-            "-{}{FRACTION}",
-            nat_range(neg_lo as u128, neg_hi.map(|h| h as u128))
-        ));
+    for k in 0..=FRACTION_DIGITS {
+        // Values N / 10^k; compare N * unit with the scaled bound.
+        let unit = 10i128.pow((FRACTION_DIGITS - k) as u32);
+        let ceil_div = |a: i128| -(-a).div_euclid(unit);
+        let lk = lo.map(|(v, e)| {
+            if e {
+                v.div_euclid(unit) + 1
+            } else {
+                ceil_div(v)
+            }
+        });
+        let hk = hi.map(|(v, e)| {
+            if e {
+                ceil_div(v) - 1
+            } else {
+                v.div_euclid(unit)
+            }
+        });
+        if let (Some(l), Some(h)) = (lk, hk)
+            && l > h
+        {
+            continue;
+        }
+        if k == 0 {
+            if let Some(r) = integer_range(lk, hk) {
+                parts.push(r);
+            }
+            continue;
+        }
+        let most = 10i128.pow(16 + k as u32) - 1;
+        let (nn_lo, nn_hi) = (lk.unwrap_or(0).max(0), hk.map_or(most, |h| h.min(most)));
+        if nn_hi >= nn_lo {
+            parts.push(fixed_range(nn_lo as u128, nn_hi as u128, k));
+        }
+        let (ng_lo, ng_hi) = (
+            hk.map_or(1, |h| (-h).max(1)),
+            lk.map_or(most, |l| (-l).min(most)),
+        );
+        if ng_hi >= ng_lo {
+            parts.push(format!("-{}", fixed_range(ng_lo as u128, ng_hi as u128, k)));
+        }
     }
     Ok(alternate(parts))
+}
+
+/// The bound times 10⁶, when that is an integer and the bound is within ±2^53.
+fn scaled(b: &Bound) -> Option<i128> {
+    if let Some(i) = integral(b.value) {
+        return i.checked_mul(SCALE);
+    }
+    let f = b.value.as_f64()?;
+    if !f.is_finite() || f.abs() > FLOAT_LIMIT {
+        return None;
+    }
+    // Rust writes the shortest text that reads back as `f`, without exponent.
+    let text = format!("{f}");
+    let (negative, text) = match text.strip_prefix('-') {
+        Some(rest) => (true, rest),
+        None => (false, text.as_str()),
+    };
+    let (int, frac) = text.split_once('.').unwrap_or((text, ""));
+    if frac.len() > FRACTION_DIGITS {
+        return None;
+    }
+    let padded = format!("{frac:0<width$}", width = FRACTION_DIGITS);
+    let value = int.parse::<i128>().ok()?.checked_mul(SCALE)? + padded.parse::<i128>().ok()?;
+    Some(if negative { -value } else { value })
+}
+
+/// Magnitudes `lo..=hi` written as `I.F` with exactly `k` fraction digits (`I` without leading zeros).
+fn fixed_range(lo: u128, hi: u128, k: usize) -> String {
+    let width = |n: u128| digits(n).len().max(k + 1);
+    let pad = |n: u128, len: usize| format!("{n:0>len$}").into_bytes();
+    let mut parts = Vec::new();
+    for len in width(lo)..=width(hi) {
+        let a = if len == width(lo) {
+            lo
+        } else {
+            10u128.pow(len as u32 - 1)
+        };
+        let b = if len == width(hi) {
+            hi
+        } else {
+            10u128.pow(len as u32) - 1
+        };
+        parts.push(fixed_same_length(&pad(a, len), &pad(b, len), k));
+    }
+    alternate(parts).unwrap_or_default()
+}
+
+/// `n` digits with the point before the last `k` (none when `k` is 0 or more than `n`).
+fn any_digits(n: usize, k: usize) -> String {
+    let run = |m: usize| match m {
+        0 => String::new(),
+        1 => "[0-9]".to_string(),
+        m => format!("[0-9]{{{m}}}"),
+    };
+    if k == 0 || k > n {
+        run(n)
+    } else {
+        format!(r"{}\.{}", run(n - k), run(k))
+    }
+}
+
+/// Like [`same_length`], with the point before the last `k` digits.
+fn fixed_same_length(a: &[u8], b: &[u8], k: usize) -> String {
+    let n = a.len();
+    if n == 0 {
+        return String::new();
+    }
+    let point = if k > 0 && n == k { r"\." } else { "" };
+    if a == b {
+        let text: String = a.iter().map(|&d| d as char).collect();
+        return if k > 0 && k < n {
+            format!(r"{}\.{}", &text[..n - k], &text[n - k..])
+        } else {
+            format!("{point}{text}")
+        };
+    }
+    if a[0] == b[0] {
+        return format!(
+            "{point}{}{}",
+            a[0] as char,
+            fixed_same_length(&a[1..], &b[1..], k)
+        );
+    }
+    let rest = n - 1;
+    let a_rest_zero = a[1..].iter().all(|&d| d == b'0');
+    let b_rest_nine = b[1..].iter().all(|&d| d == b'9');
+    let mut parts = Vec::new();
+    if !a_rest_zero {
+        parts.push(format!(
+            "{}{}",
+            a[0] as char,
+            fixed_same_length(&a[1..], &vec![b'9'; rest], k)
+        ));
+    }
+    let first = if a_rest_zero { a[0] } else { a[0] + 1 };
+    let last = if b_rest_nine { b[0] } else { b[0] - 1 };
+    if first <= last {
+        let class = if first == last {
+            (first as char).to_string()
+        } else {
+            format!("[{}-{}]", first as char, last as char)
+        };
+        parts.push(format!("{class}{}", any_digits(rest, k)));
+    }
+    if !b_rest_nine {
+        parts.push(format!(
+            "{}{}",
+            b[0] as char,
+            fixed_same_length(&vec![b'0'; rest], &b[1..], k)
+        ));
+    }
+    format!("{point}{}", alternate(parts).unwrap_or_default())
 }
 
 /// `(?:a|b|…)`, the single part, or `None` for no parts.
@@ -291,6 +425,79 @@ mod tests {
         assert!(at_least.is_match("9223372036854775807"));
         assert!(!at_least.is_match("10000000000000000000"));
         assert!(at_most.is_match("-9223372036854775808"));
+    }
+
+    fn bound(value: f64, exclusive: bool) -> Bound<'static> {
+        let number: &'static serde_json::Number =
+            Box::leak(Box::new(serde_json::Number::from_f64(value).unwrap()));
+        Bound {
+            value: number,
+            exclusive,
+            keyword: if exclusive {
+                "exclusiveMinimum"
+            } else {
+                "minimum"
+            },
+            pointer: String::new(),
+        }
+    }
+
+    #[test]
+    fn decimal_number_bounds_are_exact() {
+        // (lower, upper) as (value, exclusive).
+        type Side = Option<(f64, bool)>;
+        let cases: &[(Side, Side)] = &[
+            (Some((0.5, false)), Some((2.25, true))),
+            (Some((-1.1, false)), Some((1.1, false))),
+            (None, Some((-0.5, true))),
+            (Some((0.001, true)), None),
+            (Some((-3.0, true)), Some((-1.0, false))),
+            (Some((0.0, false)), Some((1.0, false))),
+        ];
+        for (lo, hi) in cases {
+            let lower: Vec<Bound> = lo.iter().map(|&(v, e)| bound(v, e)).collect();
+            let upper: Vec<Bound> = hi.iter().map(|&(v, e)| bound(v, e)).collect();
+            let re = full(&number(&lower, &upper).unwrap().unwrap());
+            // Exact comparison in thousandths.
+            let thousandths = |v: f64| (v * 1000.0).round() as i64;
+            for n in -4000i64..=4000 {
+                for k in 0..=3usize {
+                    let scale = 10i64.pow(k as u32);
+                    let value_k = n * 1000 / scale; // value in thousandths when exact
+                    if n * 1000 % scale != 0 {
+                        continue;
+                    }
+                    let text = if k == 0 {
+                        n.to_string()
+                    } else {
+                        let m = n.unsigned_abs();
+                        let digits = format!("{m:0>w$}", w = k + 1);
+                        let (i, f) = digits.split_at(digits.len() - k);
+                        format!("{}{i}.{f}", if n < 0 { "-" } else { "" })
+                    };
+                    let ok_lo = lo.is_none_or(|(v, e)| {
+                        if e {
+                            value_k > thousandths(v)
+                        } else {
+                            value_k >= thousandths(v)
+                        }
+                    });
+                    let ok_hi = hi.is_none_or(|(v, e)| {
+                        if e {
+                            value_k < thousandths(v)
+                        } else {
+                            value_k <= thousandths(v)
+                        }
+                    });
+                    assert_eq!(
+                        re.is_match(&text),
+                        ok_lo && ok_hi,
+                        "{text} in {lo:?}..{hi:?}"
+                    );
+                }
+            }
+            assert!(!re.is_match("1e0") && !re.is_match("01.5") && !re.is_match("1."));
+        }
     }
 
     #[test]

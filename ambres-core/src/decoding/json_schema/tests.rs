@@ -290,6 +290,11 @@ fn integer_and_number_bounds() {
         &["0", "-1"],
     );
     assert_language(
+        json!({"type": "number", "minimum": -1.5, "exclusiveMaximum": 2.25}),
+        &["-1.5", "0", "2.2", "2.249999", "1.50"],
+        &["-1.6", "2.25", "2.250001", "2.2500001", "3"],
+    );
+    assert_language(
         json!({"type": "number", "exclusiveMaximum": -2}),
         &["-2.5", "-3"],
         &["-2", "-1.5"],
@@ -444,7 +449,11 @@ fn refuses_keywords_that_change_validity() {
         "pattern",
         "",
     );
-    unsupported_at(json!({"type": "number", "minimum": 0.5}), "minimum", "");
+    unsupported_at(
+        json!({"type": "number", "minimum": 0.1234567}),
+        "minimum",
+        "",
+    );
     unsupported_at(
         json!({"type": "number", "exclusiveMaximum": 1e12}),
         "exclusiveMaximum",
