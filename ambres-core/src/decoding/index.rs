@@ -38,9 +38,13 @@ pub struct IndexStats {
 /// Allowed tokens per reachable DFA state for one (constraint, vocabulary) pair. `Send + Sync`; share it
 /// behind `Arc` and give each request a [`super::Guide`].
 ///
-/// Cost: one trie walk per index state. A state inside a JSON string allows nearly every token and its
-/// walk visits nearly the whole trie (about 1 ms at 151k tokens); states in fixed text prune at once.
-/// Memory: one bitset per distinct allowed set (19 KB at 151k tokens) plus the DFA table.
+/// Cost: one trie walk per index state. Walks prune at the first dead byte, so states in fixed text are
+/// nearly free; a state inside a JSON string body allows the plain tokens (complete text without `"`, `\`
+/// or controls) in bulk and walks only the other tokens. Measured (release, Qwen3's 151,669 tokens, a
+/// shared 2-core machine): the AmbRes `task_objects` and `ambiguity` schemas build in 1–4 ms; schemas that
+/// allow arbitrary extra properties (hundreds of states) take 20–270 ms. Determinizing and minimizing the
+/// DFA is part of the build. Memory: one bitset per distinct allowed set (19 KB at 151k tokens) plus the DFA
+/// table: 0.8 MB and 1.6 MB for the two AmbRes schemas at 151k.
 #[derive(Debug)]
 pub struct TokenIndex {
     vocabulary: Arc<Vocabulary>,

@@ -1,7 +1,7 @@
 //! A flat token trie: every distinct token prefix once, in depth-first (lexicographic) order.
 //!
 //! Walking it over a DFA visits each shared prefix once, and a dead DFA state skips the whole subtree in
-//! one jump (`skip`). Nodes are 12 bytes; the Qwen3 vocabulary (151k tokens) needs about 0.9 M nodes.
+//! one jump (`skip`). Nodes are 12 bytes, one per distinct token prefix.
 
 use super::Vocabulary;
 

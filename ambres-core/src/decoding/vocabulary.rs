@@ -34,7 +34,7 @@ pub const EOS_TOKEN_NAMES: &[&str] = &[
 ///
 /// EOS ids are never text. Ids without text (special and control tokens, gaps) are `None` and never
 /// allowed by a guide. Cheap to share behind `Arc`; the token trie used to build indexes is computed once,
-/// on first use (about 30 ms and 12 MB for 151k tokens).
+/// on first use (about 100 ms for Qwen3's 151k tokens in a release build) and shared by clones.
 #[derive(Clone)]
 pub struct Vocabulary {
     data: Vec<u8>,
