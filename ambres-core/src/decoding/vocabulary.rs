@@ -75,6 +75,7 @@ impl Vocabulary {
     /// A vocabulary from a list: entry `id` is the bytes token `id` emits, `None` for ids without text.
     ///
     /// `eos` must be non-empty and in range; EOS entries are treated as non-text whatever bytes they carry.
+    /// A token with empty text (`Some(vec![])`) is kept but never allowed by a guide (it could repeat forever).
     /// Errors ([`Error::Vocabulary`]): no EOS id, an EOS id out of range, more than `u32::MAX - 1` ids, a
     /// token longer than 65,535 bytes.
     pub fn new(tokens: Vec<Option<Vec<u8>>>, eos: Vec<u32>) -> Result<Self> {
