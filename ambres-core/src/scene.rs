@@ -154,7 +154,9 @@ impl Mask {
             return false;
         }
         let (x, y) = (p.x.floor() as u32, p.y.floor() as u32);
-        x < self.width && y < self.height && self.bits[y as usize * self.width as usize + x as usize]
+        x < self.width
+            && y < self.height
+            && self.bits[y as usize * self.width as usize + x as usize]
     }
 
     /// Number of set pixels.
@@ -352,10 +354,22 @@ mod tests {
                 cy: 1.0,
             });
         let p = obs.point_3d(Point::new(3.0, 1.0)).unwrap();
-        assert_eq!(p, Point3 { x: 1.0, y: 0.0, z: 2.0 });
+        assert_eq!(
+            p,
+            Point3 {
+                x: 1.0,
+                y: 0.0,
+                z: 2.0
+            }
+        );
         assert!(obs.point_3d(Point::new(9.0, 1.0)).is_none());
         assert!(DepthMap::new(3, 3, vec![1.0; 8]).is_err());
         let wrong = DepthMap::new(2, 2, vec![1.0; 4]).unwrap();
-        assert!(Observation::new(RgbImage::new(4, 2)).unwrap().with_depth(wrong).is_err());
+        assert!(
+            Observation::new(RgbImage::new(4, 2))
+                .unwrap()
+                .with_depth(wrong)
+                .is_err()
+        );
     }
 }

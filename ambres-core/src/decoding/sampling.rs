@@ -11,11 +11,14 @@ use crate::model::Sampling;
 /// ties. Temperature sampling divides by the temperature, keeps the smallest set of most likely tokens
 /// whose probability reaches `top_p` (ties by lowest id), and draws from it with a ChaCha8 generator seeded
 /// from the settings; a temperature that is not a positive finite number acts as greedy. Cost: one pass
-/// for greedy; for sampling, a sort of the finite logits only (after masking, usually few).
+/// for greedy; for sampling, one pass plus a partial selection of the nucleus (no full sort, no
+/// allocation after the first step).
 #[derive(Clone, Debug)]
 pub struct Sampler {
     sampling: Sampling,
     rng: ChaCha8Rng,
+    /// Reused between steps so sampling does not allocate.
+    scratch: Vec<(u32, f32)>,
 }
 
 impl Sampler {
@@ -28,6 +31,7 @@ impl Sampler {
         Sampler {
             sampling,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            scratch: Vec::new(),
         }
     }
 
@@ -44,40 +48,60 @@ impl Sampler {
     }
 
     fn sample_temperature(&mut self, logits: &[f32], temperature: f32, top_p: f32) -> Option<u32> {
-        let mut candidates: Vec<(u32, f32)> = logits
-            .iter()
-            .enumerate()
-            .filter(|(_, l)| l.is_finite())
-            .map(|(id, &l)| (id as u32, l / temperature))
-            .collect();
+        let candidates = &mut self.scratch;
+        candidates.clear();
+        candidates.extend(
+            logits
+                .iter()
+                .enumerate()
+                .filter(|(_, l)| l.is_finite())
+                .map(|(id, &l)| (id as u32, l / temperature)),
+        );
         if candidates.is_empty() {
             return None;
         }
-        candidates.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-        let top = candidates[0].1;
-        let weights: Vec<f64> = candidates
+        let top = candidates
+            .iter()
+            .map(|c| c.1)
+            .fold(f32::NEG_INFINITY, f32::max);
+        let total: f64 = candidates
             .iter()
             .map(|&(_, l)| ((l - top) as f64).exp())
-            .collect();
-        let total: f64 = weights.iter().sum();
+            .sum();
         let top_p = if top_p.is_finite() {
             top_p.clamp(0.0, 1.0)
         } else {
             1.0
         } as f64;
-        let mut kept = 0;
-        let mut mass = 0.0;
-        for weight in &weights {
-            kept += 1;
-            mass += weight / total;
-            if mass >= top_p {
-                break;
+        // The nucleus is the most likely prefix in (logit desc, id asc) order. Instead of sorting every
+        // candidate (about 150k inside a JSON string), select the best `k`, sort only those, and grow `k`
+        // until their mass reaches `top_p`: the same prefix a full sort gives, in O(n) per round.
+        let order = |a: &(u32, f32), b: &(u32, f32)| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0));
+        let n = candidates.len();
+        let mut k = n.min(64);
+        let kept = loop {
+            if k < n {
+                candidates.select_nth_unstable_by(k - 1, order);
             }
-        }
-        let kept_total: f64 = weights[..kept].iter().sum();
+            candidates[..k].sort_unstable_by(order);
+            let mut mass = 0.0;
+            let reached = candidates[..k].iter().position(|&(_, l)| {
+                mass += ((l - top) as f64).exp() / total;
+                mass >= top_p
+            });
+            match reached {
+                Some(at) => break at + 1,
+                None if k == n => break n,
+                None => k = n.min(k * 4),
+            }
+        };
+        let weights = candidates[..kept]
+            .iter()
+            .map(|&(_, l)| ((l - top) as f64).exp());
+        let kept_total: f64 = weights.clone().sum();
         let mut draw = self.rng.random::<f64>() * kept_total;
-        for (at, weight) in weights[..kept].iter().enumerate() {
-            if draw < *weight {
+        for (at, weight) in weights.enumerate() {
+            if draw < weight {
                 return Some(candidates[at].0);
             }
             draw -= weight;
@@ -161,5 +185,57 @@ mod tests {
         let zeros = (0..n).filter(|_| s.sample(&logits) == Some(0)).count();
         let p = zeros as f64 / n as f64;
         assert!((p - 0.731).abs() < 0.02, "p = {p}");
+    }
+
+    /// The nucleus by a full sort, as the definition says; the sampler must draw exactly the same tokens.
+    fn reference_draw(logits: &[f32], t: f32, top_p: f64, rng: &mut ChaCha8Rng) -> u32 {
+        let mut c: Vec<(u32, f32)> = logits
+            .iter()
+            .enumerate()
+            .filter(|(_, l)| l.is_finite())
+            .map(|(id, &l)| (id as u32, l / t))
+            .collect();
+        c.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        let top = c[0].1;
+        let w: Vec<f64> = c.iter().map(|&(_, l)| ((l - top) as f64).exp()).collect();
+        let total: f64 = w.iter().sum();
+        let (mut kept, mut mass) = (0, 0.0);
+        for x in &w {
+            kept += 1;
+            mass += x / total;
+            if mass >= top_p {
+                break;
+            }
+        }
+        let mut draw = rng.random::<f64>() * w[..kept].iter().sum::<f64>();
+        for (at, x) in w[..kept].iter().enumerate() {
+            if draw < *x {
+                return c[at].0;
+            }
+            draw -= x;
+        }
+        c[kept - 1].0
+    }
+
+    #[test]
+    fn partial_selection_draws_what_a_full_sort_draws() {
+        let mut noise = ChaCha8Rng::seed_from_u64(5);
+        for case in 0..40 {
+            // Many near-equal logits (a flat string-body step), some masked, some ties.
+            let logits: Vec<f32> = (0..3000)
+                .map(|i| match noise.random_range(0..10) {
+                    0 => NEG,
+                    1 => 2.0,
+                    _ => (noise.random::<f32>() * 4.0).round() / 2.0 + (i % 3) as f32 * 0.01,
+                })
+                .collect();
+            let top_p = [0.1f32, 0.5, 0.9, 0.99, 1.0][case % 5];
+            let mut s = temperature(0.7, top_p, case as u64);
+            let mut rng = ChaCha8Rng::seed_from_u64(case as u64);
+            for _ in 0..20 {
+                let want = reference_draw(&logits, 0.7, top_p as f64, &mut rng);
+                assert_eq!(s.sample(&logits), Some(want), "case {case}, top_p {top_p}");
+            }
+        }
     }
 }

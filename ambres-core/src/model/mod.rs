@@ -19,7 +19,6 @@ use crate::decoding::{Constraint, Vocabulary};
 use crate::error::Result;
 use crate::scene::Observation;
 
-
 /// Who says a message.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -103,10 +102,11 @@ impl Message {
 }
 
 /// How the next token is chosen.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[non_exhaustive]
 pub enum Sampling {
     /// Always the most likely allowed token (ties broken by the lowest id).
+    #[default]
     Greedy,
     /// Temperature and nucleus (top-p) sampling with a seeded generator, so a run is reproducible.
     Temperature {
@@ -117,12 +117,6 @@ pub enum Sampling {
         /// Seed of the generator.
         seed: u64,
     },
-}
-
-impl Default for Sampling {
-    fn default() -> Self {
-        Sampling::Greedy
-    }
 }
 
 /// One chat request to a [`Vlm`].
