@@ -339,6 +339,39 @@ impl ByteDfa {
         self.accepting[state as usize]
     }
 
+    /// For every live state, the fewest bytes that lead from it to an accepting state (0 when it accepts).
+    ///
+    /// Cost: one reverse breadth-first search, states × byte classes.
+    pub fn distances_to_accept(&self) -> Vec<u32> {
+        let n = self.len();
+        let mut preds: Vec<Vec<u32>> = vec![Vec::new(); n];
+        for state in 0..n as u32 {
+            for &next in self.row(state) {
+                if next != DEAD {
+                    preds[next as usize].push(state);
+                }
+            }
+        }
+        let mut distance = vec![u32::MAX; n];
+        let mut queue = std::collections::VecDeque::new();
+        for state in 0..n {
+            if self.accepting[state] {
+                distance[state] = 0;
+                queue.push_back(state as u32);
+            }
+        }
+        while let Some(state) = queue.pop_front() {
+            let d = distance[state as usize] + 1;
+            for &prev in &preds[state as usize] {
+                if distance[prev as usize] == u32::MAX {
+                    distance[prev as usize] = d;
+                    queue.push_back(prev);
+                }
+            }
+        }
+        distance
+    }
+
     /// Bytes held by the transition table and flags.
     pub fn memory_bytes(&self) -> usize {
         self.table.len() * 4 + self.accepting.len() + 256

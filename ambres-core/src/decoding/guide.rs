@@ -61,6 +61,54 @@ impl Guide {
         Ok(())
     }
 
+    /// The fewest bytes of text still needed to complete the constraint (0 when the text is complete).
+    pub fn bytes_to_finish(&self) -> usize {
+        if self.ended {
+            0
+        } else {
+            self.index.distance(self.cursor) as usize
+        }
+    }
+
+    /// The allowed tokens after which the text can still be completed within `remaining` tokens in all
+    /// (this one included), so that a generation with a token limit always ends complete.
+    ///
+    /// Returns [`Guide::mask`] itself when the budget cannot bind (the common case: a comparison, plus one
+    /// pass over the state's allowed tokens the first time a state is asked, cached in the index);
+    /// otherwise filters the allowed tokens into `scratch` (one DFA walk per allowed token). The bound
+    /// counts bytes, so it holds for vocabularies that have a token for every single byte (byte-level BPE,
+    /// SentencePiece with byte fallback, tiktoken); EOS counts as no text. When even the shortest
+    /// completion does not fit, the mask is left as is.
+    pub fn mask_within<'a>(
+        &'a self,
+        remaining: usize,
+        scratch: &'a mut TokenMask,
+    ) -> &'a TokenMask {
+        let mask = self.mask();
+        let after = remaining.saturating_sub(1);
+        if self.ended
+            || self.index.max_distance() as usize <= after
+            || self.index.max_next_distance(self.cursor, self.mask) as usize <= after
+            || self.bytes_to_finish() > remaining
+        {
+            return mask;
+        }
+        let vocabulary = self.index.vocabulary();
+        if scratch.len() != mask.len() {
+            *scratch = TokenMask::new(mask.len());
+        } else {
+            scratch.words_mut().fill(0);
+        }
+        for token in mask.iter_ones() {
+            let keep = vocabulary.is_eos(token)
+                || self.index.distance(self.index.step(self.cursor, token)) as usize <= after;
+            if keep {
+                scratch.insert(token);
+            }
+        }
+        scratch
+    }
+
     /// Whether the text so far matches the whole constraint (so EOS is allowed).
     pub fn is_accepting(&self) -> bool {
         !self.ended && self.index.is_accepting(self.cursor)

@@ -6,7 +6,7 @@
 //! the index holds only masks (deduplicated: states with the same allowed set share one) plus the DFA.
 
 use std::collections::HashMap;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 use serde::Serialize;
@@ -58,6 +58,12 @@ pub struct TokenIndex {
     /// The mask of the first step when the vocabulary strips a leading space (see
     /// [`Vocabulary::strips_leading_space`]).
     initial_mask: Option<u32>,
+    /// Per DFA state: the fewest bytes to an accepting state.
+    distance: Vec<u32>,
+    /// The largest of `distance`.
+    max_distance: u32,
+    /// Per DFA state, computed on first use: the largest `distance` after any allowed non-EOS token.
+    max_next_distance: Vec<OnceLock<u32>>,
     stats: IndexStats,
 }
 
@@ -224,9 +230,20 @@ impl TokenIndex {
             index_bytes,
             build_ms: started.elapsed().as_secs_f64() * 1000.0,
         };
+        let distance = dfa.distances_to_accept();
+        let max_distance = distance
+            .iter()
+            .copied()
+            .filter(|&d| d != u32::MAX)
+            .max()
+            .unwrap_or(0);
+        let max_next_distance = (0..dfa.len()).map(|_| OnceLock::new()).collect();
         Ok(TokenIndex {
             vocabulary: Arc::clone(vocabulary),
             dfa,
+            distance,
+            max_distance,
+            max_next_distance,
             masks: store.masks,
             continues: store.continues,
             state_mask,
@@ -281,6 +298,35 @@ impl TokenIndex {
     #[inline]
     pub(crate) fn is_accepting(&self, cursor: Cursor) -> bool {
         self.dfa.is_accepting(cursor.state)
+    }
+
+    /// The fewest bytes of text from `cursor` to a complete text.
+    #[inline]
+    pub(crate) fn distance(&self, cursor: Cursor) -> u32 {
+        self.distance[cursor.state as usize]
+    }
+
+    /// The largest distance to a complete text over every state of the index.
+    #[inline]
+    pub(crate) fn max_distance(&self) -> u32 {
+        self.max_distance
+    }
+
+    /// The largest distance to a complete text after any allowed non-EOS token at `cursor`; cached per
+    /// state (one pass over the state's allowed tokens the first time it is asked).
+    pub(crate) fn max_next_distance(&self, cursor: Cursor, mask: u32) -> u32 {
+        let compute = || {
+            self.mask_by_id(mask)
+                .iter_ones()
+                .filter(|&t| !self.vocabulary.is_eos(t))
+                .map(|t| self.distance(self.step(cursor, t)))
+                .max()
+                .unwrap_or(0)
+        };
+        if cursor.initial {
+            return compute();
+        }
+        *self.max_next_distance[cursor.state as usize].get_or_init(compute)
     }
 
     /// The cursor after the text of an allowed, non-EOS `token`.

@@ -9,7 +9,7 @@ use super::{
     Capabilities, ChatReply, ChatRequest, FinishReason, Sampling, StepLogprobs, TokenLogprob,
     TokenModel, TokenSession, Vlm,
 };
-use crate::decoding::{self, CompileOptions, Guide, Sampler, Vocabulary};
+use crate::decoding::{self, CompileOptions, Guide, Sampler, TokenMask, Vocabulary};
 use crate::error::{Error, Result};
 
 const BACKEND: &str = "local";
@@ -198,6 +198,8 @@ struct Generation<'a> {
     logits: Vec<f32>,
     /// Token ids scratch for top-k selection, reused.
     order: Vec<u32>,
+    /// The mask narrowed to what still completes within the token limit, reused.
+    budget_mask: TokenMask,
     text: Vec<u8>,
     generated: usize,
     logprobs: Option<Vec<StepLogprobs>>,
@@ -212,6 +214,7 @@ impl<'a> Generation<'a> {
             sampler: Sampler::new(request.sampling),
             logits: Vec::with_capacity(vocabulary.len()),
             order: Vec::new(),
+            budget_mask: TokenMask::new(0),
             text: Vec::new(),
             generated: 0,
             logprobs: request.top_logprobs.map(|_| Vec::new()),
@@ -251,7 +254,9 @@ impl<'a> Generation<'a> {
             }
             let step = self.request.top_logprobs.map(|k| self.top_logprobs(k));
             if let Some(guide) = &self.guide {
-                decoding::apply_mask(&mut self.logits, guide.mask());
+                let remaining = self.request.max_tokens - self.generated;
+                let mask = guide.mask_within(remaining, &mut self.budget_mask);
+                decoding::apply_mask(&mut self.logits, mask);
             }
             let token = self.sampler.sample(&self.logits).ok_or_else(|| {
                 Error::model(
@@ -586,6 +591,36 @@ mod tests {
         let reply = vlm("12345").chat(request).await.unwrap();
         assert_eq!(reply.text, "12");
         assert_eq!(reply.finish, FinishReason::Length);
+    }
+
+    #[tokio::test]
+    async fn a_token_limit_that_fits_a_completion_always_ends_complete() {
+        // The intended reply would overrun the limit inside the string; the guide's budget closes it in
+        // time. The shortest completion, `{"task_objects":[]}`, is 19 bytes.
+        let long = r#"{"task_objects":["a very long name that goes on and on and on"]}"#;
+        for max_tokens in [19, 20, 25, 30, 40, 64] {
+            let reply = vlm(long)
+                .chat(
+                    request()
+                        .with_constraint(TaskObjects::constraint())
+                        .with_max_tokens(max_tokens),
+                )
+                .await
+                .unwrap_or_else(|e| panic!("limit {max_tokens}: {e}"));
+            assert!(reply.generated_tokens <= max_tokens);
+            let objects = TaskObjects::from_model_text(&reply.text)
+                .unwrap_or_else(|e| panic!("limit {max_tokens}: {e}"));
+            assert!(
+                reply.text.starts_with(r#"{"task_objects":["#),
+                "{}",
+                reply.text
+            );
+            if max_tokens == 64 {
+                assert_eq!(reply.text, long);
+            } else {
+                assert!(objects.task_objects.len() <= 1, "{objects:?}");
+            }
+        }
     }
 
     #[tokio::test]
