@@ -168,16 +168,8 @@ fn main() {
         args.tokens,
         args.rounds
     );
-    println!(
-        "(a) {} tokens: {:?}",
-        warm_a.0,
-        truncate(&warm_a.1)
-    );
-    println!(
-        "(b) {} tokens: {:?}",
-        warm_b.0,
-        truncate(&warm_b.1)
-    );
+    println!("(a) {} tokens: {:?}", warm_a.0, truncate(&warm_a.1));
+    println!("(b) {} tokens: {:?}", warm_b.0, truncate(&warm_b.1));
     println!("(c) {warm_n} tokens: {:?}", truncate(&warm_c));
     if warm_a.1 != warm_c {
         println!("note: (a) and (c) differ in text (float summation order); counts are per run");
