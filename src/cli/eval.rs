@@ -41,6 +41,10 @@ pub struct EvalArgs {
     /// The ambiguity classifier.
     #[arg(long, value_enum, default_value_t = ClassifierKind::Vlm)]
     classifier: ClassifierKind,
+    /// Leave images out of every turn, for a backend that takes text only (a GGUF without a projector):
+    /// the VLM roles then see the task text alone.
+    #[arg(long)]
+    text_only: bool,
     /// KnowNo: calibrate qhat on this split before evaluating.
     #[arg(long, value_name = "SPLIT")]
     calibrate_on: Option<String>,
@@ -160,7 +164,9 @@ pub fn run(args: EvalArgs) -> Result<ExitCode, CliError> {
         .map(|s| (&s.observation, s.annotation.as_ref()))
         .collect();
     let vlm = build_for_dataset(&args.backend, &listed)?;
-    let mut roles = EvalRoles::from_one(Arc::new(VlmRoles::new(vlm.clone())));
+    let mut roles = EvalRoles::from_one(Arc::new(
+        VlmRoles::new(vlm.clone()).with_text_only_fallback(args.text_only),
+    ));
     let runtime = super::runtime()?;
     let mut calibration = None;
     let mut knowno = None;
