@@ -33,7 +33,7 @@
 //! Every other keyword — known ones that change validity (`uniqueItems`, `patternProperties`, `not`,
 //! `if`/`then`/`else`, `multipleOf`, `contains`, `minProperties`, `maxProperties`, `propertyNames`,
 //! `dependentRequired`, `dependentSchemas`, `unevaluated*`, `$dynamicRef`, remote `$ref`) and unknown ones —
-//! is refused with [`Error::UnsupportedSchemaKeyword`](crate::Error::UnsupportedSchemaKeyword), naming the
+//! is refused with [`Error::UnsupportedSchemaKeyword`], naming the
 //! keyword and the JSON pointer of the schema object holding it.
 //!
 //! # Approximations (all of them narrow the language, none widens it)
