@@ -354,9 +354,9 @@ impl ByteDfa {
         }
         let mut distance = vec![u32::MAX; n];
         let mut queue = std::collections::VecDeque::new();
-        for state in 0..n {
+        for (state, slot) in distance.iter_mut().enumerate() {
             if self.accepting[state] {
-                distance[state] = 0;
+                *slot = 0;
                 queue.push_back(state as u32);
             }
         }
