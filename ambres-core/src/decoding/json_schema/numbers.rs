@@ -171,7 +171,8 @@ fn scaled(b: &Bound) -> Option<i128> {
     Some(if negative { -value } else { value })
 }
 
-/// Magnitudes `lo..=hi` written as `I.F` with exactly `k` fraction digits (`I` without leading zeros).
+/// Magnitudes `lo..=hi` written as `I.F` with exactly `k` fraction digits (`I` without leading zeros); with `k`
+/// 0, the naturals `lo..=hi` (`lo <= hi`).
 fn fixed_range(lo: u128, hi: u128, k: usize) -> String {
     let width = |n: u128| digits(n).len().max(k + 1);
     let pad = |n: u128, len: usize| format!("{n:0>len$}").into_bytes();
@@ -187,7 +188,7 @@ fn fixed_range(lo: u128, hi: u128, k: usize) -> String {
         } else {
             10u128.pow(len as u32) - 1
         };
-        parts.push(fixed_same_length(&pad(a, len), &pad(b, len), k));
+        parts.push(same_length(&pad(a, len), &pad(b, len), k));
     }
     alternate(parts).unwrap_or_default()
 }
@@ -206,8 +207,9 @@ fn any_digits(n: usize, k: usize) -> String {
     }
 }
 
-/// Like [`same_length`], with the point before the last `k` digits.
-fn fixed_same_length(a: &[u8], b: &[u8], k: usize) -> String {
+/// Digit strings of one length between `a` and `b` (inclusive, `a <= b`), with the point before the last `k`
+/// digits (no point when `k` is 0).
+fn same_length(a: &[u8], b: &[u8], k: usize) -> String {
     let n = a.len();
     if n == 0 {
         return String::new();
@@ -225,7 +227,7 @@ fn fixed_same_length(a: &[u8], b: &[u8], k: usize) -> String {
         return format!(
             "{point}{}{}",
             a[0] as char,
-            fixed_same_length(&a[1..], &b[1..], k)
+            same_length(&a[1..], &b[1..], k)
         );
     }
     let rest = n - 1;
@@ -236,7 +238,7 @@ fn fixed_same_length(a: &[u8], b: &[u8], k: usize) -> String {
         parts.push(format!(
             "{}{}",
             a[0] as char,
-            fixed_same_length(&a[1..], &vec![b'9'; rest], k)
+            same_length(&a[1..], &vec![b'9'; rest], k)
         ));
     }
     let first = if a_rest_zero { a[0] } else { a[0] + 1 };
@@ -253,7 +255,7 @@ fn fixed_same_length(a: &[u8], b: &[u8], k: usize) -> String {
         parts.push(format!(
             "{}{}",
             b[0] as char,
-            fixed_same_length(&vec![b'0'; rest], &b[1..], k)
+            same_length(&vec![b'0'; rest], &b[1..], k)
         ));
     }
     format!("{point}{}", alternate(parts).unwrap_or_default())
@@ -299,9 +301,9 @@ pub(super) fn integer_range(lo: Option<i128>, hi: Option<i128>) -> Option<String
 fn nat_range(lo: u128, hi: Option<u128>) -> String {
     let lo_len = digits(lo).len();
     match hi {
-        Some(hi) => bounded(lo, hi),
+        Some(hi) => fixed_range(lo, hi, 0),
         None => {
-            let same = bounded(lo, 10u128.pow(lo_len as u32) - 1);
+            let same = fixed_range(lo, 10u128.pow(lo_len as u32) - 1, 0);
             if lo_len >= INT_DIGITS {
                 same
             } else {
@@ -313,70 +315,6 @@ fn nat_range(lo: u128, hi: Option<u128>) -> String {
 
 fn digits(n: u128) -> Vec<u8> {
     n.to_string().into_bytes()
-}
-
-/// Naturals in `[lo, hi]` (`lo <= hi`).
-fn bounded(lo: u128, hi: u128) -> String {
-    let (lo_len, hi_len) = (digits(lo).len(), digits(hi).len());
-    let mut parts = Vec::new();
-    for len in lo_len..=hi_len {
-        let a = if len == lo_len {
-            lo
-        } else {
-            10u128.pow(len as u32 - 1)
-        };
-        let b = if len == hi_len {
-            hi
-        } else {
-            10u128.pow(len as u32) - 1
-        };
-        parts.push(same_length(&digits(a), &digits(b)));
-    }
-    alternate(parts).unwrap_or_default()
-}
-
-/// Digit strings of one length between `a` and `b` (inclusive, `a <= b`).
-fn same_length(a: &[u8], b: &[u8]) -> String {
-    if a.is_empty() {
-        return String::new();
-    }
-    if a[0] == b[0] {
-        return format!("{}{}", a[0] as char, same_length(&a[1..], &b[1..]));
-    }
-    let rest = a.len() - 1;
-    let a_rest_zero = a[1..].iter().all(|&d| d == b'0');
-    let b_rest_nine = b[1..].iter().all(|&d| d == b'9');
-    let mut parts = Vec::new();
-    if !a_rest_zero {
-        parts.push(format!(
-            "{}{}",
-            a[0] as char,
-            same_length(&a[1..], &vec![b'9'; rest])
-        ));
-    }
-    let first = if a_rest_zero { a[0] } else { a[0] + 1 };
-    let last = if b_rest_nine { b[0] } else { b[0] - 1 };
-    if first <= last {
-        let class = if first == last {
-            (first as char).to_string()
-        } else {
-            format!("[{}-{}]", first as char, last as char)
-        };
-        let tail = match rest {
-            0 => String::new(),
-            1 => "[0-9]".to_string(),
-            n => format!("[0-9]{{{n}}}"),
-        };
-        parts.push(format!("{class}{tail}"));
-    }
-    if !b_rest_nine {
-        parts.push(format!(
-            "{}{}",
-            b[0] as char,
-            same_length(&vec![b'0'; rest], &b[1..])
-        ));
-    }
-    alternate(parts).unwrap_or_default()
 }
 
 #[cfg(test)]
