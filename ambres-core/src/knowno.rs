@@ -520,13 +520,16 @@ impl KnowNo {
         Ok(scored)
     }
 
-    /// Calibrates `qhat` on `items` (scored up to `concurrency` at a time) and keeps it.
+    /// Calibrates `qhat` on `items` (scored up to `concurrency` at a time) and keeps it; `progress` hears
+    /// each scored item (pass [`NoProgress`](crate::eval::NoProgress) to ignore it).
     pub async fn calibrate(
         &self,
         items: &[LabelledTask],
         concurrency: usize,
+        progress: &dyn crate::eval::EvalProgress,
     ) -> Result<Calibration> {
         let concurrency = concurrency.max(1);
+        progress.start(items.len(), 0);
         let mut scores = vec![0.0; items.len()];
         let mut not_listed = 0;
         let mut running = tokio::task::JoinSet::new();
@@ -548,7 +551,9 @@ impl KnowNo {
                 not_listed += 1;
             }
             scores[i] = 1.0 - scored.probabilities[t];
+            progress.advance();
         }
+        progress.finish();
         let qhat = conformal_quantile(&scores, self.inner.config.epsilon)?;
         self.set_qhat(qhat);
         Ok(Calibration {

@@ -192,13 +192,9 @@ pub fn run(args: EvalArgs) -> Result<ExitCode, CliError> {
             match (calibration_split, args.qhat) {
                 (Some(c), _) => {
                     let items = labelled(c, None);
-                    eprintln!(
-                        "calibrating KnowNo on `{}` ({} samples)…",
-                        c.name(),
-                        items.len()
-                    );
                     let started = std::time::Instant::now();
-                    let cal = runtime.block_on(k.calibrate(&items, args.concurrency))?;
+                    let progress = Bar(bar("calibrating KnowNo")?);
+                    let cal = runtime.block_on(k.calibrate(&items, args.concurrency, &progress))?;
                     eprintln!(
                         "KnowNo calibrated on `{}` ({} samples, {:.1} s): qhat = {:.4} (ε = {}, T = {})",
                         c.name(),

@@ -1,4 +1,5 @@
 use std::collections::VecDeque;
+use std::sync::atomic::Ordering;
 
 use super::*;
 use crate::model::{Capabilities, FinishReason, StepLogprobs, TokenLogprob};
@@ -337,8 +338,29 @@ async fn classification_scores_options_and_asks_about_the_set() {
     assert!(err.to_string().contains("object list"), "{err}");
 }
 
+/// Records what a calibration told its progress listener.
+#[derive(Default)]
+struct Counting {
+    started: Mutex<Option<(usize, usize)>>,
+    advanced: std::sync::atomic::AtomicUsize,
+    finished: std::sync::atomic::AtomicBool,
+}
+
+impl crate::eval::EvalProgress for Counting {
+    fn start(&self, total: usize, done: usize) {
+        *self.started.lock().unwrap() = Some((total, done));
+    }
+    fn advance(&self) {
+        self.advanced.fetch_add(1, Ordering::SeqCst);
+    }
+    fn finish(&self) {
+        self.finished.store(true, Ordering::SeqCst);
+    }
+}
+
 #[tokio::test]
 async fn calibration_uses_one_minus_the_true_options_probability() {
+    let progress = Counting::default();
     // Two calibration tasks. The options come back in a seeded order, so script the letters after
     // learning where the true option landed: score every letter equal except the true one.
     let items = vec![
@@ -375,7 +397,10 @@ async fn calibration_uses_one_minus_the_true_options_probability() {
         replies.push(letters(&lps));
     }
     let knowno = KnowNo::new(QueueVlm::new(replies), config).unwrap();
-    let cal = knowno.calibrate(&items, 1).await.unwrap();
+    let cal = knowno.calibrate(&items, 1, &progress).await.unwrap();
+    assert_eq!(*progress.started.lock().unwrap(), Some((items.len(), 0)));
+    assert_eq!(progress.advanced.load(Ordering::SeqCst), items.len());
+    assert!(progress.finished.load(Ordering::SeqCst));
     // Item 1: p(true) = e^0 / (e^0 + 4 e^−1); item 2: all equal → 0.2.
     let e = (-1.0f64).exp();
     let p1 = 1.0 / (1.0 + 4.0 * e);
