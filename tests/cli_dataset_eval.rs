@@ -168,6 +168,35 @@ fn eval_with_the_mock_reports_resumes_and_runs_knowno() {
         table.contains("## KnowNo calibration") && table.contains("qhat = "),
         "{table}"
     );
+    // Every scored task is journalled; a re-run (here after losing samples.jsonl, as an interrupted run
+    // would) scores nothing again, and calibration and coverage come out the same.
+    let journal = knowno.join("knowno.jsonl");
+    let lines = |p: &Path| std::fs::read_to_string(p).unwrap().lines().count();
+    let journalled = lines(&journal);
+    assert!(journalled > 0);
+    std::fs::remove_file(knowno.join("samples.jsonl")).unwrap();
+    let knowno_args = [
+        "eval",
+        "--data",
+        data_s,
+        "--out",
+        knowno.to_str().unwrap(),
+        "--classifier",
+        "knowno",
+        "--calibrate-on",
+        "train",
+    ];
+    assert_eq!(ok(&knowno_args), table);
+    assert_eq!(lines(&journal), journalled);
+    let mut hotter = knowno_args.to_vec();
+    hotter.extend(["--temperature", "1"]);
+    let refused = ambres(&hotter);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("use another journal"),
+        "{}",
+        String::from_utf8_lossy(&refused.stderr)
+    );
 
     let refused = ambres(&[
         "eval",

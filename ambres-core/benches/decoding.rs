@@ -1,12 +1,14 @@
-//! Criterion benchmarks of the decoding engine: index build for the two AmbRes schemas, mask retrieval and
-//! advance. Over the built-in byte-level vocabulary always, and over Qwen3's 151k vocabulary when the
+//! Criterion benchmarks of the decoding engine: index build for the two AmbRes schemas, mask retrieval,
+//! applying a mask to a step's logits, and advance. Over the built-in byte-level vocabulary always, and over Qwen3's 151k vocabulary when the
 //! fixture is present (`bash scripts/fixtures.sh`). Run: `cargo bench -p ambres-core --bench decoding`.
 //! The comparison with outlines-core is the `decoding_bench` example.
 
 use std::hint::black_box;
 use std::sync::Arc;
 
-use ambres_core::decoding::{CompileOptions, Constraint, Guide, TokenIndex, Vocabulary};
+use ambres_core::decoding::{
+    CompileOptions, Constraint, Guide, TokenIndex, Vocabulary, apply_mask,
+};
 use criterion::{Criterion, criterion_group, criterion_main};
 
 const SCHEMAS: [(&str, &str); 2] = [
@@ -69,6 +71,18 @@ fn bench(c: &mut Criterion) {
                     for position in &positions {
                         black_box(position.mask().as_words().as_ptr());
                     }
+                })
+            });
+            // One step's logits (a fresh copy, as a model hands them over) masked, over the whole walk.
+            let raw: Vec<f32> = (0..vocabulary.len()).map(|i| (i % 97) as f32).collect();
+            let mut logits = raw.clone();
+            c.bench_function(&format!("apply/{vocab_name}/{schema_name}"), |b| {
+                b.iter(|| {
+                    for position in &positions {
+                        logits.copy_from_slice(&raw);
+                        apply_mask(black_box(&mut logits), position.mask());
+                    }
+                    black_box(logits[0])
                 })
             });
             c.bench_function(&format!("advance/{vocab_name}/{schema_name}"), |b| {

@@ -29,6 +29,7 @@
 //! listed here") is the true one, as in KnowNo.
 
 use std::collections::HashMap;
+use std::path::Path;
 use std::sync::{Arc, Mutex, RwLock};
 
 use async_trait::async_trait;
@@ -38,6 +39,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::jsonl;
 use crate::model::{ChatReply, ChatRequest, Message, Vlm};
 use crate::outputs::{AmbiguityVerdict, TaskObjects};
 use crate::prompts;
@@ -51,6 +53,8 @@ pub const SCORING_QUESTION: &str = "Which option is correct? Answer with a singl
 pub const NOT_LISTED: &str = "an option not listed here";
 /// The option that pads a list shorter than four.
 pub const DO_NOTHING: &str = "do nothing";
+/// The file name `ambres eval` gives KnowNo's score journal in its output folder ([`KnowNo::with_journal`]).
+pub const JOURNAL_FILE: &str = "knowno.jsonl";
 /// The option letters.
 pub const LETTERS: [char; 5] = ['A', 'B', 'C', 'D', 'E'];
 
@@ -438,6 +442,40 @@ struct Inner {
     config: KnowNoConfig,
     qhat: RwLock<Option<f64>>,
     history: Mutex<HashMap<String, ScoredOptions>>,
+    journal: Mutex<Option<jsonl::Appender>>,
+}
+
+/// One line of the score journal ([`KnowNo::with_journal`]): a scored task and what it was scored with.
+#[derive(Debug, Serialize, Deserialize)]
+struct JournalEntry {
+    model: String,
+    temperature: f64,
+    seed: u64,
+    top_logprobs: usize,
+    max_option_tokens: usize,
+    scored: ScoredOptions,
+}
+
+impl JournalEntry {
+    fn new(model: String, config: &KnowNoConfig, scored: ScoredOptions) -> Self {
+        JournalEntry {
+            model,
+            temperature: config.temperature,
+            seed: config.seed,
+            top_logprobs: config.top_logprobs,
+            max_option_tokens: config.max_option_tokens,
+            scored,
+        }
+    }
+
+    /// Whether the entry was scored as `model` with `config` would score it (ε plays no part in scores).
+    fn matches(&self, model: &str, config: &KnowNoConfig) -> bool {
+        self.model == model
+            && self.temperature == config.temperature
+            && self.seed == config.seed
+            && self.top_logprobs == config.top_logprobs
+            && self.max_option_tokens == config.max_option_tokens
+    }
 }
 
 /// The KnowNo classifier. Cheap to clone (shared state).
@@ -466,8 +504,50 @@ impl KnowNo {
                 config,
                 qhat: RwLock::new(None),
                 history: Mutex::new(HashMap::new()),
+                journal: Mutex::new(None),
             }),
         })
+    }
+
+    /// Keeps every task this classifier scores in the JSON-lines file `path` (a line appended and flushed
+    /// as each task is scored) and reads back the scores an earlier run left there, so an interrupted
+    /// calibration or evaluation goes on without asking the model again, and [`KnowNo::coverage`] counts
+    /// the tasks of both runs. A last line cut off by an interruption is dropped. A journal written by
+    /// another model or with other settings (temperature, seed, top log-probabilities, option tokens) is
+    /// [`Error::Config`]; a line that is not an entry is [`Error::Dataset`].
+    pub fn with_journal(self, path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let model = self.inner.vlm.name();
+        let config = &self.inner.config;
+        let mut restored = HashMap::new();
+        for (line, entry) in jsonl::read::<JournalEntry>(path)? {
+            if !entry.matches(&model, config) {
+                return Err(Error::config(format!(
+                    "{} line {line} holds KnowNo scores of {} (T = {}, seed {}, top {}, {} option tokens), \
+                     not of {model} (T = {}, seed {}, top {}, {} option tokens); use another journal",
+                    path.display(),
+                    entry.model,
+                    entry.temperature,
+                    entry.seed,
+                    entry.top_logprobs,
+                    entry.max_option_tokens,
+                    config.temperature,
+                    config.seed,
+                    config.top_logprobs,
+                    config.max_option_tokens,
+                )));
+            }
+            let scored = entry.scored;
+            restored.insert(history_key(&scored.task, &scored.objects), scored);
+        }
+        let appender = jsonl::Appender::open(path)?;
+        if let Ok(mut history) = self.inner.history.lock() {
+            history.extend(restored);
+        }
+        if let Ok(mut journal) = self.inner.journal.lock() {
+            *journal = Some(appender);
+        }
+        Ok(self)
     }
 
     /// Sets the threshold (as a calibration would).
@@ -492,8 +572,12 @@ impl KnowNo {
         &self.inner.config
     }
 
-    /// Runs steps 1–4 for `task` among `objects` (two model calls) and remembers the result.
+    /// Runs steps 1–4 for `task` among `objects` (two model calls) and remembers the result (in the
+    /// journal too, when there is one); a task scored before among the same objects is not scored again.
     pub async fn score(&self, task: &str, objects: &[String]) -> Result<ScoredOptions> {
+        if let Some(scored) = self.scored(task, objects) {
+            return Ok(scored);
+        }
         let config = &self.inner.config;
         let request = ChatRequest::new(vec![Message::user(options_prompt(task, objects))])
             .with_max_tokens(config.max_option_tokens)
@@ -514,6 +598,15 @@ impl KnowNo {
             options,
             probabilities: softmax_with_temperature(&logprobs, config.temperature),
         };
+        if let Ok(mut journal) = self.inner.journal.lock()
+            && let Some(journal) = journal.as_mut()
+        {
+            journal.append(&JournalEntry::new(
+                self.inner.vlm.name(),
+                config,
+                scored.clone(),
+            ))?;
+        }
         if let Ok(mut h) = self.inner.history.lock() {
             h.insert(history_key(task, objects), scored.clone());
         }
@@ -574,8 +667,9 @@ impl KnowNo {
             .cloned()
     }
 
-    /// Empirical coverage over `items` already scored: the fraction whose true option is in the
-    /// prediction set, and how many could be counted (items never scored are skipped).
+    /// Empirical coverage over `items` already scored (in this run or read from the journal): the
+    /// fraction whose true option is in the prediction set, and how many could be counted (items never
+    /// scored are skipped).
     pub fn coverage(&self, items: &[LabelledTask]) -> (Option<f64>, usize) {
         let Some(qhat) = self.qhat() else {
             return (None, 0);

@@ -47,6 +47,7 @@ pub mod dataset;
 pub mod decoding;
 pub mod error;
 pub mod eval;
+mod jsonl;
 pub mod knowno;
 pub mod model;
 pub mod outputs;

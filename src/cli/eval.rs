@@ -9,7 +9,7 @@ use ambres::dataset::{Dataset, SceneAnnotation, Split};
 use ambres::eval::{
     CalibrationSummary, EvalOptions, EvalProgress, EvalRoles, RunInfo, evaluate, load_scenes,
 };
-use ambres::knowno::{KnowNo, KnowNoConfig, LabelledTask};
+use ambres::knowno::{JOURNAL_FILE, KnowNo, KnowNoConfig, LabelledTask};
 use ambres::model::Vlm;
 use ambres::scene::Observation;
 use ambres::vlm_roles::VlmRoles;
@@ -63,7 +63,8 @@ pub struct EvalArgs {
     /// Samples evaluated at once (requests in flight for remote backends).
     #[arg(long, value_name = "N", default_value_t = 1)]
     concurrency: usize,
-    /// Where the reports and the resumable `samples.jsonl` go; re-running with the same folder resumes.
+    /// Where the reports, the resumable `samples.jsonl` and KnowNo's `knowno.jsonl` go; re-running with the same
+    /// folder resumes.
     #[arg(long, value_name = "DIR", default_value = "ambres-eval")]
     out: PathBuf,
 }
@@ -188,7 +189,11 @@ pub fn run(args: EvalArgs) -> Result<ExitCode, CliError> {
                 annotated.extend(c.image_ids().filter_map(|id| c.annotation(id).cloned()));
             }
             let text_vlm = build_knowno(&args.backend, vlm.clone(), annotated);
-            let k = KnowNo::new(text_vlm, config).map_err(CliError::refused)?;
+            std::fs::create_dir_all(&args.out)
+                .map_err(|e| CliError::from(ambres::Error::io(&args.out, e)))?;
+            let k = KnowNo::new(text_vlm, config)
+                .and_then(|k| k.with_journal(args.out.join(JOURNAL_FILE)))
+                .map_err(CliError::refused)?;
             match (calibration_split, args.qhat) {
                 (Some(c), _) => {
                     let items = labelled(c, None);

@@ -92,17 +92,26 @@ impl TokenMask {
 /// Sets every logit whose token `mask` does not allow to `f32::NEG_INFINITY`.
 ///
 /// Logits past the mask's length (models often pad their output layer beyond the vocabulary) are
-/// disallowed too. Cost: one pass over the words, touching logits only in words that are not all-ones.
+/// disallowed too. Cost: one pass over the words; an all-ones word touches no logit, an all-zeros word is one
+/// fill, and a mixed word touches only its disallowed logits.
 pub fn apply_mask(logits: &mut [f32], mask: &TokenMask) {
     for (at, chunk) in logits.chunks_mut(64).enumerate() {
         let word = mask.words.get(at).copied().unwrap_or(0);
-        if word == u64::MAX {
+        let valid = u64::MAX >> (64 - chunk.len());
+        let word = word & valid;
+        if word == valid {
             continue;
         }
-        for (bit, logit) in chunk.iter_mut().enumerate() {
-            if word >> bit & 1 == 0 {
-                *logit = f32::NEG_INFINITY;
-            }
+        if word == 0 {
+            // Most words outside strings: nothing allowed, one vectorisable fill.
+            chunk.fill(f32::NEG_INFINITY);
+            continue;
+        }
+        // Visit only the disallowed tokens of the word.
+        let mut disallowed = !word & valid;
+        while disallowed != 0 {
+            chunk[disallowed.trailing_zeros() as usize] = f32::NEG_INFINITY;
+            disallowed &= disallowed - 1;
         }
     }
 }
@@ -137,6 +146,44 @@ mod tests {
                 assert_eq!(logit, 1.0);
             } else {
                 assert_eq!(logit, f32::NEG_INFINITY, "id {id}");
+            }
+        }
+    }
+
+    proptest::proptest! {
+        /// Whatever the pattern of allowed tokens (all-ones, all-zeros and mixed words) and however the
+        /// logits' length relates to the mask's, a logit stays exactly when its token is allowed.
+        #[test]
+        fn apply_keeps_exactly_the_allowed_logits(
+            len in 1usize..300,
+            extra in 0usize..130,
+            shorter in proptest::bool::ANY,
+            dense in 0u8..4,
+            seed in proptest::prelude::any::<u64>(),
+        ) {
+            let mut mask = TokenMask::new(len);
+            let mut state = seed | 1;
+            for id in 0..len as u32 {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                // dense 0: none allowed, 3: all, otherwise mixed; runs of 64 make whole words either way.
+                let allowed = match dense {
+                    0 => false,
+                    3 => true,
+                    1 => state % 64 == 0 || (id / 64) % 2 == 0,
+                    _ => state % 2 == 0,
+                };
+                if allowed {
+                    mask.insert(id);
+                }
+            }
+            let n = if shorter { len.saturating_sub(extra).max(1) } else { len + extra };
+            let mut logits: Vec<f32> = (0..n).map(|i| i as f32).collect();
+            apply_mask(&mut logits, &mask);
+            for (id, &logit) in logits.iter().enumerate() {
+                let want = if mask.contains(id as u32) { id as f32 } else { f32::NEG_INFINITY };
+                proptest::prop_assert_eq!(logit, want, "id {}", id);
             }
         }
     }

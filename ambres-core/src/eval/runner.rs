@@ -7,8 +7,6 @@
 //! is the paper's protocol, not the agent's dialogue (which only asks when it judges the task ambiguous).
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::fs::OpenOptions;
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -323,28 +321,7 @@ fn resume(
     }
     let path = dir.join(PROGRESS_FILE);
     let mut done = BTreeMap::new();
-    if !path.is_file() {
-        return Ok(done);
-    }
-    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-    let complete_len = text.rfind('\n').map_or(0, |i| i + 1);
-    if complete_len < text.len() {
-        // An interrupted write left a partial line: cut it off so appends start on a fresh line.
-        let file = OpenOptions::new()
-            .write(true)
-            .open(&path)
-            .map_err(|e| Error::io(&path, e))?;
-        file.set_len(complete_len as u64)
-            .map_err(|e| Error::io(&path, e))?;
-    }
-    for (line_no, line) in text[..complete_len].lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let result: SampleResult = serde_json::from_str(line).map_err(|e| Error::Dataset {
-            path: path.clone(),
-            reason: format!("line {}: bad JSON: {e}", line_no + 1),
-        })?;
+    for (line_no, result) in crate::jsonl::read::<SampleResult>(&path)? {
         let matches = split
             .samples()
             .get(result.index)
@@ -353,10 +330,8 @@ fn resume(
             return Err(Error::Dataset {
                 path: path.clone(),
                 reason: format!(
-                    "line {}: sample {} ({:?}) is not in this split; use another --out folder",
-                    line_no + 1,
-                    result.index,
-                    result.task
+                    "line {line_no}: sample {} ({:?}) is not in this split; use another --out folder",
+                    result.index, result.task
                 ),
             });
         }
@@ -392,15 +367,7 @@ pub async fn evaluate(
         None => BTreeMap::new(),
     };
     let mut writer = match &options.out {
-        Some(dir) => {
-            let path = dir.join(PROGRESS_FILE);
-            let file = OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&path)
-                .map_err(|e| Error::io(&path, e))?;
-            Some((path, file))
-        }
+        Some(dir) => Some(crate::jsonl::Appender::open(&dir.join(PROGRESS_FILE))?),
         None => None,
     };
     let todo: Vec<usize> = (0..n).filter(|i| !done.contains_key(i)).collect();
@@ -432,13 +399,8 @@ pub async fn evaluate(
         };
         let result =
             joined.map_err(|e| Error::model("eval", format!("a sample task failed: {e}")))?;
-        if let Some((path, file)) = writer.as_mut() {
-            let mut line =
-                serde_json::to_string(&result).map_err(|e| Error::config(e.to_string()))?;
-            line.push('\n');
-            file.write_all(line.as_bytes())
-                .map_err(|e| Error::io(&*path, e))?;
-            file.flush().map_err(|e| Error::io(&*path, e))?;
+        if let Some(writer) = writer.as_mut() {
+            writer.append(&result)?;
         }
         done.insert(result.index, result);
         progress.advance();
@@ -638,11 +600,11 @@ mod tests {
         )
         .await
         .unwrap();
-        let mut f = OpenOptions::new()
+        let mut f = std::fs::OpenOptions::new()
             .append(true)
             .open(out.join(PROGRESS_FILE))
             .unwrap();
-        f.write_all(b"{\"index\": 9, \"id\"").unwrap();
+        std::io::Write::write_all(&mut f, b"{\"index\": 9, \"id\"").unwrap();
         drop(f);
         let progress = Counting::default();
         let resumed = evaluate(

@@ -358,11 +358,10 @@ impl crate::eval::EvalProgress for Counting {
     }
 }
 
-#[tokio::test]
-async fn calibration_uses_one_minus_the_true_options_probability() {
-    let progress = Counting::default();
-    // Two calibration tasks. The options come back in a seeded order, so script the letters after
-    // learning where the true option landed: score every letter equal except the true one.
+/// Two calibration tasks and the model replies that score them. The options come back in a seeded
+/// order, so the letters are scripted after learning where the true option landed: every letter scores
+/// the same except the true one (log-probability 0 for the first task, −5 like the rest for the second).
+fn two_calibration_tasks(config: &KnowNoConfig) -> (Vec<LabelledTask>, Vec<ChatReply>) {
     let items = vec![
         LabelledTask {
             task: "Pick up the red block.".into(),
@@ -375,7 +374,6 @@ async fn calibration_uses_one_minus_the_true_options_probability() {
             truth: vec!["blue block".into()],
         },
     ];
-    let config = KnowNoConfig::default();
     let mut replies = Vec::new();
     for (item, true_lp) in items.iter().zip([0.0f32, -5.0]) {
         let option = format!("A) {}", item.task.trim_end_matches('.').to_lowercase());
@@ -396,6 +394,14 @@ async fn calibration_uses_one_minus_the_true_options_probability() {
         replies.push(text(&option));
         replies.push(letters(&lps));
     }
+    (items, replies)
+}
+
+#[tokio::test]
+async fn calibration_uses_one_minus_the_true_options_probability() {
+    let progress = Counting::default();
+    let config = KnowNoConfig::default();
+    let (items, replies) = two_calibration_tasks(&config);
     let knowno = KnowNo::new(QueueVlm::new(replies), config).unwrap();
     let cal = knowno.calibrate(&items, 1, &progress).await.unwrap();
     assert_eq!(*progress.started.lock().unwrap(), Some((items.len(), 0)));
@@ -429,4 +435,87 @@ fn a_backend_without_logprobs_is_refused() {
     let vlm = QueueVlm::new(vec![]);
     assert!(KnowNo::new(vlm.clone(), KnowNoConfig::default().with_temperature(0.0)).is_err());
     assert!(KnowNo::new(vlm, KnowNoConfig::default().with_epsilon(1.0)).is_err());
+}
+
+#[tokio::test]
+async fn a_journal_resumes_scoring_without_the_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("knowno.jsonl");
+    let config = KnowNoConfig::default();
+    let (items, replies) = two_calibration_tasks(&config);
+    let first = KnowNo::new(QueueVlm::new(replies), config.clone())
+        .unwrap()
+        .with_journal(&path)
+        .unwrap();
+    let a = first
+        .score(&items[0].task, &items[0].objects)
+        .await
+        .unwrap();
+    // Scoring the same task again asks the model nothing (its queue holds only the second task's replies).
+    assert_eq!(
+        first
+            .score(&items[0].task, &items[0].objects)
+            .await
+            .unwrap(),
+        a
+    );
+    let b = first
+        .score(&items[1].task, &items[1].objects)
+        .await
+        .unwrap();
+    drop(first);
+    assert_eq!(std::fs::read_to_string(&path).unwrap().lines().count(), 2);
+
+    // A second run over the same journal: no replies at all, yet calibration and coverage see both tasks.
+    let second = KnowNo::new(QueueVlm::new(Vec::new()), config.clone())
+        .unwrap()
+        .with_journal(&path)
+        .unwrap();
+    assert_eq!(second.scored(&items[0].task, &items[0].objects), Some(a));
+    assert_eq!(second.scored(&items[1].task, &items[1].objects), Some(b));
+    let cal = second
+        .calibrate(&items, 1, &crate::eval::NoProgress)
+        .await
+        .unwrap();
+    assert!((cal.qhat - 0.8).abs() < 1e-6);
+    assert_eq!(second.coverage(&items), (Some(1.0), 2));
+    // A task the journal lacks still goes to the model (whose queue is empty here).
+    assert!(matches!(
+        second.score("Pick up the green bowl.", &objects()).await,
+        Err(Error::Model { .. })
+    ));
+}
+
+#[tokio::test]
+async fn a_journal_of_other_settings_or_garbage_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("knowno.jsonl");
+    let config = KnowNoConfig::default();
+    let (items, replies) = two_calibration_tasks(&config);
+    let first = KnowNo::new(QueueVlm::new(replies), config.clone())
+        .unwrap()
+        .with_journal(&path)
+        .unwrap();
+    first
+        .score(&items[0].task, &items[0].objects)
+        .await
+        .unwrap();
+    drop(first);
+    let hotter = KnowNo::new(QueueVlm::new(Vec::new()), config.with_temperature(1.0))
+        .unwrap()
+        .with_journal(&path);
+    match hotter {
+        Err(Error::Config { reason }) => {
+            assert!(
+                reason.contains("line 1") && reason.contains("T = 5"),
+                "{reason}"
+            )
+        }
+        other => panic!("expected a config error, got {other:?}"),
+    }
+    std::fs::write(&path, "{\"model\": 3}\n").unwrap();
+    let garbage = KnowNo::new(QueueVlm::new(Vec::new()), KnowNoConfig::default())
+        .unwrap()
+        .with_journal(&path);
+    assert!(matches!(garbage, Err(Error::Dataset { .. })), "{garbage:?}");
 }
