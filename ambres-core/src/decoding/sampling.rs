@@ -111,23 +111,62 @@ impl Sampler {
 }
 
 fn greedy(logits: &[f32]) -> Option<u32> {
-    let mut best: Option<(u32, f32)> = None;
-    for (id, &logit) in logits.iter().enumerate() {
-        if !logit.is_finite() {
-            continue;
-        }
-        if best.is_none_or(|(_, b)| logit > b) {
-            best = Some((id as u32, logit));
+    // Two passes the compiler vectorises: the largest finite logit, kept per lane (NaN and ±inf never
+    // win a comparison below), then the first id that holds it (the lowest id on ties).
+    const LANES: usize = 16;
+    let finite_max = |m: f32, l: f32| if l > m && l < f32::INFINITY { l } else { m };
+    let mut lanes = [f32::NEG_INFINITY; LANES];
+    let chunks = logits.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for chunk in chunks {
+        for (m, &l) in lanes.iter_mut().zip(chunk) {
+            *m = finite_max(*m, l);
         }
     }
-    best.map(|(id, _)| id)
+    let max = rest.iter().copied().fold(
+        lanes.into_iter().fold(f32::NEG_INFINITY, finite_max),
+        finite_max,
+    );
+    if max == f32::NEG_INFINITY {
+        return None;
+    }
+    logits.iter().position(|&l| l == max).map(|id| id as u32)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::strategy::Strategy;
 
     const NEG: f32 = f32::NEG_INFINITY;
+
+    /// The one-pass rule greedy must agree with: the largest finite logit, the lowest id on ties.
+    fn greedy_reference(logits: &[f32]) -> Option<u32> {
+        let mut best: Option<(u32, f32)> = None;
+        for (id, &logit) in logits.iter().enumerate() {
+            if logit.is_finite() && best.is_none_or(|(_, b)| logit > b) {
+                best = Some((id as u32, logit));
+            }
+        }
+        best.map(|(id, _)| id)
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn greedy_agrees_with_the_one_pass_rule(
+            logits in proptest::collection::vec(
+                proptest::prop_oneof![
+                    6 => (-8i32..8).prop_map(|v| v as f32 / 2.0),
+                    1 => proptest::strategy::Just(f32::NEG_INFINITY),
+                    1 => proptest::strategy::Just(f32::INFINITY),
+                    1 => proptest::strategy::Just(f32::NAN),
+                ],
+                0..100,
+            )
+        ) {
+            proptest::prop_assert_eq!(greedy(&logits), greedy_reference(&logits));
+        }
+    }
 
     #[test]
     fn greedy_takes_max_and_lowest_id_on_ties() {

@@ -6,7 +6,11 @@
 //!   (c) plain `llama-cpp-2`: a hand-written decode / greedy-sample loop with no ambres code.
 //! Each round runs (a), (b), (c) once, interleaved so machine load hits all three alike; the prompt is
 //! evaluated once per way and reused (KV cache) so the figures are decoding speed. Prints the median
-//! tokens/s of each and the ratios (targets: (b)/(a) >= 0.98, (a)/(c) >= 0.95).
+//! tokens/s of each and the ratios (targets: (b)/(a) >= 0.98, (a)/(c) >= 0.95), both as the ratio of the
+//! medians and as the median of the per-round ratios. On a shared machine the model's own step time
+//! swings by several percent between runs, so the bench also times, without the model, the work the
+//! guided loop adds per token (copy the step's logits, budget-aware mask, greedy sample, advance, against
+//! the unconstrained copy + sample) and prints it as a share of an (a) step: that figure is not noisy.
 //!
 //! Run (SmolLM2 from scripts/fixtures.sh):
 //!   cargo bench -p ambres-llama-cpp --bench throughput -- [--tokens N] [--rounds R] [--threads T]
@@ -18,8 +22,10 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use ambres_core::decoding::Constraint;
-use ambres_core::model::{ChatRequest, LocalVlm, Message};
+use ambres_core::decoding::{
+    CompileOptions, Constraint, Guide, Sampler, TokenMask, Vocabulary, apply_mask, compile,
+};
+use ambres_core::model::{ChatRequest, LocalVlm, Message, Sampling, TokenModel};
 use ambres_core::outputs::AMBIGUITY_SCHEMA;
 use ambres_llama_cpp::{LlamaCppBuilder, shared_backend};
 use llama_cpp_2::context::params::LlamaContextParams;
@@ -176,6 +182,7 @@ fn main() {
     }
 
     let (mut ra, mut rb, mut rc) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut rba, mut rac) = (Vec::new(), Vec::new());
     for _ in 0..args.rounds {
         let t = Instant::now();
         let (n, _) = generated(vlm.generate(&free));
@@ -186,13 +193,89 @@ fn main() {
         let t = Instant::now();
         let (n, _) = plain(args.tokens);
         rc.push(n as f64 / t.elapsed().as_secs_f64());
+        let last = |v: &Vec<f64>| v[v.len() - 1];
+        rba.push(last(&rb) / last(&ra));
+        rac.push(last(&ra) / last(&rc));
     }
     let (a, b, c) = (median(ra), median(rb), median(rc));
     println!("(a) ambres unconstrained      {a:8.1} tokens/s");
     println!("(b) ambres ambiguity schema   {b:8.1} tokens/s");
     println!("(c) plain llama-cpp-2         {c:8.1} tokens/s");
-    println!("(b)/(a) = {:.3}   (target >= 0.98)", b / a);
-    println!("(a)/(c) = {:.3}   (target >= 0.95)", a / c);
+    println!(
+        "(b)/(a) = {:.3}   median per round {:.3}   (target >= 0.98)",
+        b / a,
+        median(rba)
+    );
+    println!(
+        "(a)/(c) = {:.3}   median per round {:.3}   (target >= 0.95)",
+        a / c,
+        median(rac)
+    );
+
+    // The guided loop's own work, without the model.
+    let vocabulary = Arc::clone(ours.vocabulary());
+    let (guided_us, free_us) = loop_cost(&vocabulary, &guided, args.tokens);
+    let step_us = 1e6 / a;
+    println!(
+        "loop work per token without the model: guided {guided_us:.1} µs, unconstrained {free_us:.1} µs \
+         ({} tokens in the vocabulary)",
+        vocabulary.len()
+    );
+    println!(
+        "guided decoding adds {:.1} µs per token = {:.2}% of an (a) step ({step_us:.0} µs): (b)/(a) \
+         without noise ~ {:.3}",
+        guided_us - free_us,
+        100.0 * (guided_us - free_us) / step_us,
+        step_us / (step_us + guided_us - free_us)
+    );
+}
+
+/// Microseconds per token of the guided loop's work (copy the step's logits, budget-aware mask, greedy
+/// sample, advance) and of the unconstrained loop's (copy, sample), each the median of 15 walks of up to
+/// `tokens` steps over fixed pseudo-random logits, as `LocalVlm` does them.
+fn loop_cost(vocabulary: &Arc<Vocabulary>, guided: &ChatRequest, tokens: usize) -> (f64, f64) {
+    let constraint = guided.constraint.as_ref().expect("a constrained request");
+    let index = compile(constraint, vocabulary, &CompileOptions::default()).expect("index");
+    let n = vocabulary.len();
+    let steps: Vec<Vec<f32>> = (0..tokens)
+        .map(|s| {
+            (0..n)
+                .map(|i| ((i * 2_654_435_761 + s * 40_503) % 10_007) as f32 / 1000.0)
+                .collect()
+        })
+        .collect();
+    let mut logits = Vec::with_capacity(n);
+    let mut scratch = TokenMask::new(n);
+    let (mut guided_runs, mut free_runs) = (Vec::new(), Vec::new());
+    for _ in 0..15 {
+        let mut guide = Guide::new(Arc::clone(&index));
+        let mut sampler = Sampler::new(Sampling::Greedy);
+        let t = Instant::now();
+        let mut done = 0;
+        for (s, raw) in steps.iter().enumerate() {
+            if guide.is_finished() {
+                break;
+            }
+            logits.clear();
+            logits.extend_from_slice(raw);
+            apply_mask(&mut logits, guide.mask_within(tokens - s, &mut scratch));
+            let token = sampler.sample(&logits).expect("an allowed token");
+            if vocabulary.is_eos(token) {
+                break;
+            }
+            guide.advance(token).expect("allowed");
+            done += 1;
+        }
+        guided_runs.push(t.elapsed().as_secs_f64() * 1e6 / done.max(1) as f64);
+        let t = Instant::now();
+        for raw in &steps {
+            logits.clear();
+            logits.extend_from_slice(raw);
+            std::hint::black_box(sampler.sample(&logits));
+        }
+        free_runs.push(t.elapsed().as_secs_f64() * 1e6 / steps.len() as f64);
+    }
+    (median(guided_runs), median(free_runs))
 }
 
 fn truncate(text: &str) -> String {
