@@ -75,7 +75,10 @@ impl Guide {
     ///
     /// Returns [`Guide::mask`] itself when the budget cannot bind (the common case: a comparison, plus one
     /// pass over the state's allowed tokens the first time a state is asked, cached in the index);
-    /// otherwise filters the allowed tokens into `scratch` (one DFA walk per allowed token). The bound
+    /// otherwise a narrowed mask the index keeps per state and distance (one pass over the state's
+    /// allowed tokens the first time, then a binary search), or, at the first step of a space-stripping
+    /// vocabulary and in states with very many distinct distances, the allowed tokens filtered into
+    /// `scratch` (one DFA walk per allowed token). The bound
     /// counts bytes, so it holds for vocabularies that have a token for every single byte (byte-level BPE,
     /// SentencePiece with byte fallback, tiktoken); EOS counts as no text. When even the shortest
     /// completion does not fit, the mask is left as is.
@@ -92,6 +95,13 @@ impl Guide {
             || self.bytes_to_finish() > remaining
         {
             return mask;
+        }
+        if let Some(narrowed) = self.index.narrowed(
+            self.cursor,
+            self.mask,
+            u32::try_from(after).unwrap_or(u32::MAX),
+        ) {
+            return narrowed;
         }
         let vocabulary = self.index.vocabulary();
         if scratch.len() != mask.len() {

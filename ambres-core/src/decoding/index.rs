@@ -6,6 +6,7 @@
 //! the index holds only masks (deduplicated: states with the same allowed set share one) plus the DFA.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
@@ -64,6 +65,11 @@ pub struct TokenIndex {
     max_distance: u32,
     /// Per DFA state, computed on first use: the largest `distance` after any allowed non-EOS token.
     max_next_distance: Vec<OnceLock<u32>>,
+    /// Per DFA state, computed the first time a token budget narrows a step there: its allowed tokens
+    /// grouped by the distance left after them (`None` when they have too many distinct distances).
+    narrowing: Vec<OnceLock<Option<Narrowing>>>,
+    /// Bytes the narrowing masks hold, at most [`NARROWING_BYTES_LIMIT`].
+    narrowing_bytes: AtomicUsize,
     stats: IndexStats,
 }
 
@@ -238,12 +244,16 @@ impl TokenIndex {
             .max()
             .unwrap_or(0);
         let max_next_distance = (0..dfa.len()).map(|_| OnceLock::new()).collect();
+        let narrowing = (0..dfa.len()).map(|_| OnceLock::new()).collect();
+        let narrowing_bytes = AtomicUsize::new(0);
         Ok(TokenIndex {
             vocabulary: Arc::clone(vocabulary),
             dfa,
             distance,
             max_distance,
             max_next_distance,
+            narrowing,
+            narrowing_bytes,
             masks: store.masks,
             continues: store.continues,
             state_mask,
@@ -329,6 +339,61 @@ impl TokenIndex {
         *self.max_next_distance[cursor.state as usize].get_or_init(compute)
     }
 
+    /// The allowed tokens at `cursor` (whose mask is `mask`) after which a complete text is at most
+    /// `after` bytes away, EOS included where allowed. Cached per state: the first call walks each allowed
+    /// token once and keeps one mask per distinct distance, later calls are a binary search. `None` at the
+    /// first step of a space-stripping vocabulary, where a state's tokens leave more than
+    /// [`MAX_NARROWING_MASKS`] distinct distances, or once the index's narrowing masks would pass
+    /// [`NARROWING_BYTES_LIMIT`]; the caller then filters token by token. These masks are not part of
+    /// [`IndexStats::index_bytes`] (they exist only for states where a budget narrowed a step).
+    pub(crate) fn narrowed(&self, cursor: Cursor, mask: u32, after: u32) -> Option<&TokenMask> {
+        if cursor.initial {
+            return None;
+        }
+        let narrowing = self.narrowing[cursor.state as usize]
+            .get_or_init(|| self.narrowing_of(cursor, mask))
+            .as_ref()?;
+        let fits = narrowing.within.partition_point(|(d, _)| *d <= after);
+        Some(match fits {
+            0 => &narrowing.eos_only,
+            n => &narrowing.within[n - 1].1,
+        })
+    }
+
+    fn narrowing_of(&self, cursor: Cursor, mask: u32) -> Option<Narrowing> {
+        let allowed = self.mask_by_id(mask);
+        let mut eos_only = TokenMask::new(allowed.len());
+        let mut by_distance: Vec<(u32, u32)> = Vec::new();
+        for token in allowed.iter_ones() {
+            if self.vocabulary.is_eos(token) {
+                eos_only.insert(token);
+            } else {
+                by_distance.push((self.distance(self.step(cursor, token)), token));
+            }
+        }
+        by_distance.sort_unstable();
+        let mut distinct = by_distance.iter().map(|&(d, _)| d).collect::<Vec<_>>();
+        distinct.dedup();
+        if distinct.len() > MAX_NARROWING_MASKS {
+            return None;
+        }
+        let bytes = (distinct.len() + 1) * eos_only.memory_bytes();
+        self.narrowing_bytes
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |held| {
+                (held + bytes <= NARROWING_BYTES_LIMIT).then_some(held + bytes)
+            })
+            .ok()?;
+        let mut within = Vec::with_capacity(distinct.len());
+        let mut current = eos_only.clone();
+        for group in by_distance.chunk_by(|a, b| a.0 == b.0) {
+            for &(_, token) in group {
+                current.insert(token);
+            }
+            within.push((group[0].0, current.clone()));
+        }
+        Some(Narrowing { eos_only, within })
+    }
+
     /// The cursor after the text of an allowed, non-EOS `token`.
     #[inline]
     pub(crate) fn step(&self, cursor: Cursor, token: u32) -> Cursor {
@@ -342,6 +407,21 @@ impl TokenIndex {
             initial: false,
         }
     }
+}
+
+/// Most distinct distances a state's narrowing keeps masks for (each mask is a vocabulary-sized bitset).
+pub(crate) const MAX_NARROWING_MASKS: usize = 32;
+
+/// Most bytes one index spends on narrowing masks (states past it filter token by token).
+pub(crate) const NARROWING_BYTES_LIMIT: usize = 64 << 20;
+
+/// A state's allowed tokens grouped by the distance to a complete text after them.
+#[derive(Debug)]
+struct Narrowing {
+    /// The allowed EOS tokens alone: what is left when no text token fits.
+    eos_only: TokenMask,
+    /// Ascending distinct distances `d`, each with the allowed tokens (EOS included) that leave at most `d`.
+    within: Vec<(u32, TokenMask)>,
 }
 
 /// Distinct masks, in order of first appearance, with the bytes they hold.

@@ -212,6 +212,41 @@ fn identical_masks_are_shared_and_stats_add_up() {
 }
 
 #[test]
+fn budget_masks_agree_when_a_state_has_too_many_distances_to_cache() {
+    // After "x", the token for alternative k needs k more bytes: 40 distinct distances, more than the
+    // index caches per state, so that state takes the token-by-token path; its answers must not change.
+    let heads: Vec<char> = ('A'..='Z').chain('a'..='n').collect();
+    let alternatives: Vec<String> = heads
+        .iter()
+        .enumerate()
+        .map(|(k, c)| format!("{c}[0-9]{{{k}}}"))
+        .collect();
+    let pattern = format!("x(?:{})", alternatives.join("|"));
+    let mut tokens: Vec<String> = heads.iter().map(|c| c.to_string()).collect();
+    tokens.extend(["x".to_string(), "0".to_string(), "00".to_string()]);
+    let refs: Vec<&str> = tokens.iter().map(String::as_str).collect();
+    let v = vocab(&refs);
+    let mut guide = Guide::new(index(&pattern, &v));
+    guide.advance(heads.len() as u32).unwrap(); // "x"
+    let mut scratch = crate::decoding::TokenMask::new(0);
+    for remaining in [1usize, 2, 5, 10, 20, 39, 40, 41] {
+        let after = remaining - 1;
+        let got: Vec<u32> = guide
+            .mask_within(remaining, &mut scratch)
+            .iter_ones()
+            .collect();
+        let expected: Vec<u32> = if guide.bytes_to_finish() > remaining {
+            allowed(&guide)
+        } else {
+            (0..heads.len() as u32)
+                .filter(|&k| k as usize <= after)
+                .collect()
+        };
+        assert_eq!(got, expected, "remaining {remaining}");
+    }
+}
+
+#[test]
 fn index_is_send_and_sync() {
     fn check<T: Send + Sync>() {}
     check::<TokenIndex>();
@@ -444,6 +479,53 @@ proptest! {
             let token = *choice.get(&text);
             guide.advance(token).unwrap();
             state = reference.walk_token(state, token).unwrap();
+        }
+    }
+
+    /// Along a random path, the budget-narrowed mask equals a token-by-token filter: every allowed token
+    /// after which the text can still be finished in the bytes left (EOS always), or the whole mask when
+    /// even the shortest completion does not fit. Budgets are drawn low so narrowing happens.
+    #[test]
+    fn budget_masks_match_a_token_by_token_filter(
+        pattern in regex_strategy(),
+        tokens in prop::collection::vec(token_strategy(), 1..14),
+        choices in prop::collection::vec((any::<prop::sample::Index>(), 0usize..12), 12),
+    ) {
+        let mut list: Vec<Option<Vec<u8>>> = tokens.into_iter().map(Some).collect();
+        list.push(None);
+        let eos = list.len() as u32 - 1;
+        let v = Arc::new(Vocabulary::new(list, vec![eos]).unwrap());
+        let Ok(built) =
+            TokenIndex::build(&Constraint::Regex(pattern.clone()), &v, &CompileOptions::default())
+        else {
+            return Ok(());
+        };
+        let mut guide = Guide::new(Arc::new(built));
+        let mut scratch = crate::decoding::TokenMask::new(0);
+        for (choice, remaining) in choices {
+            let all = allowed(&guide);
+            let after = remaining.saturating_sub(1);
+            let expected: Vec<u32> = if guide.bytes_to_finish() > remaining {
+                all.clone()
+            } else {
+                all.iter()
+                    .copied()
+                    .filter(|&t| {
+                        let mut next = guide.clone();
+                        t == eos || (next.advance(t).is_ok() && next.bytes_to_finish() <= after)
+                    })
+                    .collect()
+            };
+            // Twice: the first call fills the state's cache, the second reads it.
+            for _ in 0..2 {
+                let got: Vec<u32> = guide.mask_within(remaining, &mut scratch).iter_ones().collect();
+                prop_assert_eq!(&got, &expected, "pattern {} remaining {}", pattern, remaining);
+            }
+            let text: Vec<u32> = all.into_iter().filter(|&t| t != eos).collect();
+            if text.is_empty() {
+                break;
+            }
+            guide.advance(*choice.get(&text)).unwrap();
         }
     }
 }
