@@ -23,7 +23,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use ambres_core::decoding::{
-    CompileOptions, Constraint, Guide, Sampler, TokenMask, Vocabulary, apply_mask, compile,
+    CompileOptions, Constraint, Guide, Sampler, TokenIndex, TokenMask, Vocabulary, apply_mask,
 };
 use ambres_core::model::{ChatRequest, LocalVlm, Message, Sampling, TokenModel};
 use ambres_core::outputs::AMBIGUITY_SCHEMA;
@@ -214,12 +214,16 @@ fn main() {
 
     // The guided loop's own work, without the model.
     let vocabulary = Arc::clone(ours.vocabulary());
-    let (guided_us, free_us) = loop_cost(&vocabulary, &guided, args.tokens);
+    let (guided_us, first_us, free_us) = loop_cost(&vocabulary, &guided, args.tokens);
     let step_us = 1e6 / a;
     println!(
         "loop work per token without the model: guided {guided_us:.1} µs, unconstrained {free_us:.1} µs \
          ({} tokens in the vocabulary)",
         vocabulary.len()
+    );
+    println!(
+        "  (the first walk over a fresh index, which builds the budget-narrowing masks of the states it \
+         narrows in: {first_us:.1} µs per token)"
     );
     println!(
         "guided decoding adds {:.1} µs per token = {:.2}% of an (a) step ({step_us:.0} µs): (b)/(a) \
@@ -232,10 +236,13 @@ fn main() {
 
 /// Microseconds per token of the guided loop's work (copy the step's logits, budget-aware mask, greedy
 /// sample, advance) and of the unconstrained loop's (copy, sample), each the median of 15 walks of up to
-/// `tokens` steps over fixed pseudo-random logits, as `LocalVlm` does them.
-fn loop_cost(vocabulary: &Arc<Vocabulary>, guided: &ChatRequest, tokens: usize) -> (f64, f64) {
+/// `tokens` steps over fixed pseudo-random logits, as `LocalVlm` does them; plus the first guided walk
+/// alone, over a freshly built index (not the process cache), which pays for building the narrowing masks.
+fn loop_cost(vocabulary: &Arc<Vocabulary>, guided: &ChatRequest, tokens: usize) -> (f64, f64, f64) {
     let constraint = guided.constraint.as_ref().expect("a constrained request");
-    let index = compile(constraint, vocabulary, &CompileOptions::default()).expect("index");
+    let index = Arc::new(
+        TokenIndex::build(constraint, vocabulary, &CompileOptions::default()).expect("index"),
+    );
     let n = vocabulary.len();
     let steps: Vec<Vec<f32>> = (0..tokens)
         .map(|s| {
@@ -275,7 +282,8 @@ fn loop_cost(vocabulary: &Arc<Vocabulary>, guided: &ChatRequest, tokens: usize) 
         }
         free_runs.push(t.elapsed().as_secs_f64() * 1e6 / steps.len() as f64);
     }
-    (median(guided_runs), median(free_runs))
+    let first = guided_runs[0];
+    (median(guided_runs), first, median(free_runs))
 }
 
 fn truncate(text: &str) -> String {
