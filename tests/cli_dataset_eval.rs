@@ -143,38 +143,10 @@ fn eval_with_the_mock_reports_resumes_and_runs_knowno() {
     // Re-running with the same folder resumes: nothing is evaluated again, the report is the same.
     let again = ok(&["eval", "--data", data_s, "--out", out_s, "--limit", "9"]);
     assert_eq!(again, table);
-    assert_eq!(
-        std::fs::read_to_string(out.join("samples.jsonl"))
-            .unwrap()
-            .lines()
-            .count(),
-        9
-    );
+    let lines = |p: &Path| std::fs::read_to_string(p).unwrap().lines().count();
+    assert_eq!(lines(&out.join("samples.jsonl")), 9);
 
     let knowno = tmp.path().join("knowno");
-    let table = ok(&[
-        "eval",
-        "--data",
-        data_s,
-        "--out",
-        knowno.to_str().unwrap(),
-        "--classifier",
-        "knowno",
-        "--calibrate-on",
-        "train",
-    ]);
-    assert!(table.contains("(knowno) | GT object list |"), "{table}");
-    assert!(
-        table.contains("## KnowNo calibration") && table.contains("qhat = "),
-        "{table}"
-    );
-    // Every scored task is journalled; a re-run (here after losing samples.jsonl, as an interrupted run
-    // would) scores nothing again, and calibration and coverage come out the same.
-    let journal = knowno.join("knowno.jsonl");
-    let lines = |p: &Path| std::fs::read_to_string(p).unwrap().lines().count();
-    let journalled = lines(&journal);
-    assert!(journalled > 0);
-    std::fs::remove_file(knowno.join("samples.jsonl")).unwrap();
     let knowno_args = [
         "eval",
         "--data",
@@ -186,6 +158,18 @@ fn eval_with_the_mock_reports_resumes_and_runs_knowno() {
         "--calibrate-on",
         "train",
     ];
+    let table = ok(&knowno_args);
+    assert!(table.contains("(knowno) | GT object list |"), "{table}");
+    assert!(
+        table.contains("## KnowNo calibration") && table.contains("qhat = "),
+        "{table}"
+    );
+    // Every scored task is journalled; a re-run (here after losing samples.jsonl, as an interrupted run
+    // would) scores nothing again, and calibration and coverage come out the same.
+    let journal = knowno.join("knowno.jsonl");
+    let journalled = lines(&journal);
+    assert!(journalled > 0);
+    std::fs::remove_file(knowno.join("samples.jsonl")).unwrap();
     assert_eq!(ok(&knowno_args), table);
     assert_eq!(lines(&journal), journalled);
     let mut hotter = knowno_args.to_vec();

@@ -437,16 +437,22 @@ fn a_backend_without_logprobs_is_refused() {
     assert!(KnowNo::new(vlm, KnowNoConfig::default().with_epsilon(1.0)).is_err());
 }
 
+/// KnowNo over a queue of `replies`, with its score journal at `path`.
+fn journalled(
+    replies: Vec<ChatReply>,
+    config: KnowNoConfig,
+    path: &std::path::Path,
+) -> Result<KnowNo> {
+    KnowNo::new(QueueVlm::new(replies), config)?.with_journal(path)
+}
+
 #[tokio::test]
 async fn a_journal_resumes_scoring_without_the_model() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("knowno.jsonl");
     let config = KnowNoConfig::default();
     let (items, replies) = two_calibration_tasks(&config);
-    let first = KnowNo::new(QueueVlm::new(replies), config.clone())
-        .unwrap()
-        .with_journal(&path)
-        .unwrap();
+    let first = journalled(replies, config.clone(), &path).unwrap();
     let a = first
         .score(&items[0].task, &items[0].objects)
         .await
@@ -467,10 +473,7 @@ async fn a_journal_resumes_scoring_without_the_model() {
     assert_eq!(std::fs::read_to_string(&path).unwrap().lines().count(), 2);
 
     // A second run over the same journal: no replies at all, yet calibration and coverage see both tasks.
-    let second = KnowNo::new(QueueVlm::new(Vec::new()), config.clone())
-        .unwrap()
-        .with_journal(&path)
-        .unwrap();
+    let second = journalled(Vec::new(), config.clone(), &path).unwrap();
     assert_eq!(second.scored(&items[0].task, &items[0].objects), Some(a));
     assert_eq!(second.scored(&items[1].task, &items[1].objects), Some(b));
     let cal = second
@@ -492,18 +495,13 @@ async fn a_journal_of_other_settings_or_garbage_is_refused() {
     let path = dir.path().join("knowno.jsonl");
     let config = KnowNoConfig::default();
     let (items, replies) = two_calibration_tasks(&config);
-    let first = KnowNo::new(QueueVlm::new(replies), config.clone())
-        .unwrap()
-        .with_journal(&path)
-        .unwrap();
+    let first = journalled(replies, config.clone(), &path).unwrap();
     first
         .score(&items[0].task, &items[0].objects)
         .await
         .unwrap();
     drop(first);
-    let hotter = KnowNo::new(QueueVlm::new(Vec::new()), config.with_temperature(1.0))
-        .unwrap()
-        .with_journal(&path);
+    let hotter = journalled(Vec::new(), config.with_temperature(1.0), &path);
     match hotter {
         Err(Error::Config { reason }) => {
             assert!(
@@ -514,8 +512,6 @@ async fn a_journal_of_other_settings_or_garbage_is_refused() {
         other => panic!("expected a config error, got {other:?}"),
     }
     std::fs::write(&path, "{\"model\": 3}\n").unwrap();
-    let garbage = KnowNo::new(QueueVlm::new(Vec::new()), KnowNoConfig::default())
-        .unwrap()
-        .with_journal(&path);
+    let garbage = journalled(Vec::new(), KnowNoConfig::default(), &path);
     assert!(matches!(garbage, Err(Error::Dataset { .. })), "{garbage:?}");
 }
