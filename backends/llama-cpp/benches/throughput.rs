@@ -23,10 +23,10 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use ambres_core::decoding::{
-    CompileOptions, Constraint, Guide, Sampler, TokenIndex, TokenMask, Vocabulary, apply_mask,
+    CompileOptions, Guide, Sampler, TokenIndex, TokenMask, Vocabulary, apply_mask,
 };
-use ambres_core::model::{ChatRequest, LocalVlm, Message, Sampling, TokenModel};
-use ambres_core::outputs::AMBIGUITY_SCHEMA;
+use ambres_core::model::{ChatRequest, Message, Sampling, TokenModel};
+use ambres_core::outputs::{AmbiguityVerdict, SchemaOutput};
 use ambres_llama_cpp::{LlamaCppBuilder, shared_backend};
 use llama_cpp_2::context::params::LlamaContextParams;
 use llama_cpp_2::llama_batch::LlamaBatch;
@@ -101,11 +101,10 @@ fn main() {
         .build()
         .expect("SmolLM2 loads (run scripts/fixtures.sh)");
     let prompt_text = ours.render_prompt(&messages).unwrap();
-    let vlm = LocalVlm::new(Arc::new(ours.clone()));
+    let vlm = ours.clone().into_vlm();
     let free = ChatRequest::new(messages.clone()).with_max_tokens(args.tokens);
-    let schema: serde_json::Value = serde_json::from_str(AMBIGUITY_SCHEMA).unwrap();
     let guided = ChatRequest::new(messages)
-        .with_constraint(Constraint::JsonSchema(schema))
+        .with_constraint(AmbiguityVerdict::constraint())
         .with_max_tokens(args.tokens);
 
     // (c): plain llama-cpp-2 (the process's llama.cpp backend is shared; it may be initialised once).

@@ -25,6 +25,14 @@ const NOT_GENERATIVE: &[&str] = &[
     "wavtokenizer-dec",
 ];
 
+/// [`Error::ModelFile`] for `path`.
+pub(crate) fn file_error(path: &Path, reason: impl Into<String>) -> Error {
+    Error::ModelFile {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
 /// The metadata of a GGUF file that the backend looks at.
 #[derive(Debug)]
 pub(crate) struct GgufHeader {
@@ -35,10 +43,7 @@ pub(crate) struct GgufHeader {
 impl GgufHeader {
     /// Opens `path`: it must exist, be a regular file, start with the `GGUF` magic and have a readable header.
     pub(crate) fn open(path: &Path) -> Result<Self, Error> {
-        let file_error = |reason: String| Error::ModelFile {
-            path: path.to_path_buf(),
-            reason,
-        };
+        let file_error = |reason: String| file_error(path, reason);
         let meta =
             std::fs::metadata(path).map_err(|e| file_error(format!("cannot read it: {e}")))?;
         if !meta.is_file() {
@@ -89,10 +94,7 @@ impl GgufHeader {
     }
 
     fn error(&self, reason: impl Into<String>) -> Error {
-        Error::ModelFile {
-            path: self.path.clone(),
-            reason: reason.into(),
-        }
+        file_error(&self.path, reason)
     }
 
     /// Checks that this file is a text-generating language model (not a projector, not an encoder).

@@ -13,7 +13,7 @@ use llama_cpp_2::model::LlamaModel;
 use llama_cpp_2::model::params::LlamaModelParams;
 use llama_cpp_2::mtmd::{MtmdContext, MtmdContextParams};
 
-use crate::files::GgufHeader;
+use crate::files::{GgufHeader, file_error};
 use crate::runtime::{model_error, shared_backend};
 use crate::session::{ContextCell, Evaluated, LlamaCppSession};
 use crate::template::{PromptTemplate, media_marker};
@@ -141,27 +141,28 @@ impl LlamaCppBuilder {
         let (context_size, batch_size, threads) = self.check_settings()?;
         let header = GgufHeader::open(&self.model)?;
         let arch = header.check_language_model()?;
-        let projector = match &self.mmproj {
-            Some(path) => Some(GgufHeader::open(path)?),
-            None => None,
-        };
+        let projector = self
+            .mmproj
+            .as_deref()
+            .map(|path| GgufHeader::open(path).map(|header| (path, header)))
+            .transpose()?;
         let backend = shared_backend()?;
         let params = LlamaModelParams::default().with_n_gpu_layers(self.gpu_layers);
         let model = LlamaModel::load_from_file(backend, &self.model, &params).map_err(|e| {
-            Error::ModelFile {
-                path: self.model.clone(),
-                reason: format!(
+            file_error(
+                &self.model,
+                format!(
                     "llama.cpp could not load it ({e}): architecture `{arch}` unsupported by this llama.cpp, \
                      or tensors missing or corrupt"
                 ),
-            }
+            )
         })?;
         let model = Arc::new(model);
         let template = PromptTemplate::resolve(&model, self.chat_template.as_deref())?;
         let vocabulary = Arc::new(vocabulary_of(&model)?);
 
-        let mtmd = match (&self.mmproj, projector) {
-            (Some(path), Some(projector)) => {
+        let mtmd = match projector {
+            Some((path, projector)) => {
                 projector.check_projector(model.n_embd())?;
                 Some(Mutex::new(load_projector(
                     path,
@@ -170,7 +171,7 @@ impl LlamaCppBuilder {
                     self.gpu_layers > 0,
                 )?))
             }
-            _ => None,
+            None => None,
         };
 
         let name = header
@@ -212,10 +213,7 @@ fn load_projector(
     threads: i32,
     use_gpu: bool,
 ) -> Result<MtmdContext, Error> {
-    let file_error = |reason: String| Error::ModelFile {
-        path: path.to_path_buf(),
-        reason,
-    };
+    let file_error = |reason: String| file_error(path, reason);
     let path_str = path
         .to_str()
         .ok_or_else(|| file_error("the path is not valid UTF-8".into()))?;

@@ -38,12 +38,13 @@ pub fn shared_backend() -> Result<&'static LlamaBackend, Error> {
             LlamaBackend::init().map_err(|e| e.to_string())
         })
         .as_ref()
-        .map_err(|reason| Error::Model {
-            backend: BACKEND,
-            message: format!(
-                "cannot initialise llama.cpp ({reason}); if the program calls llama-cpp-2 directly, take the \
-                 backend from ambres_llama_cpp::shared_backend()"
-            ),
-            source: None,
+        .map_err(|reason| {
+            Error::model(
+                BACKEND,
+                format!(
+                    "cannot initialise llama.cpp ({reason}); if the program calls llama-cpp-2 directly, take \
+                     the backend from ambres_llama_cpp::shared_backend()"
+                ),
+            )
         })
 }

@@ -63,11 +63,12 @@ pub(crate) struct Evaluated {
     n_past: i32,
 }
 
-impl Evaluated {
-    fn context(&mut self) -> &mut ContextCell {
-        &mut self.cell
-    }
+/// The error of a session whose context was dropped after a failed decode.
+fn state_lost() -> Error {
+    Error::model(crate::runtime::BACKEND, "session state lost after an error")
+}
 
+impl Evaluated {
     fn forget(&mut self) {
         self.cell.with_dependent_mut(|_, ctx| ctx.clear_kv_cache());
         self.items.clear();
@@ -179,9 +180,7 @@ impl LlamaCppSession {
     }
 
     fn state(&mut self) -> Result<&mut Evaluated, Error> {
-        self.state.as_mut().ok_or_else(|| {
-            Error::model(crate::runtime::BACKEND, "session state lost after an error")
-        })
+        self.state.as_mut().ok_or_else(state_lost)
     }
 
     /// Evaluates `prompt`, reusing the cached prefix it shares with what the context holds.
@@ -207,23 +206,22 @@ impl LlamaCppSession {
         {
             keep = 0;
         }
-        let keep_pos: i32 = prompt.items[..keep].iter().map(Item::positions).sum();
-        let removed = if keep == 0 {
-            state.forget();
-            true
-        } else {
+        let mut keep_pos: i32 = prompt.items[..keep].iter().map(Item::positions).sum();
+        if keep > 0 {
             let p0 = u32::try_from(keep_pos).unwrap_or(0);
-            state
-                .context()
+            let removed = state
+                .cell
                 .with_dependent_mut(|_, ctx| ctx.clear_kv_cache_seq(Some(0), Some(p0), None))
-                .unwrap_or(false)
-        };
-        if !removed {
-            // This model's memory cannot drop a suffix (recurrent or sliding-window): start over.
-            state.forget();
-            keep = 0;
+                .unwrap_or(false);
+            if !removed {
+                // This model's memory cannot drop a suffix (recurrent or sliding-window): start over.
+                keep = 0;
+                keep_pos = 0;
+            }
         }
-        let keep_pos: i32 = prompt.items[..keep].iter().map(Item::positions).sum();
+        if keep == 0 {
+            state.forget();
+        }
         state.items.truncate(keep);
         state.n_past = keep_pos;
         self.reused = usize::try_from(keep_pos).unwrap_or(0);
@@ -273,9 +271,7 @@ impl LlamaCppSession {
     fn decode_tokens(&mut self, tokens: &[i32]) -> Result<(), Error> {
         let context_size = i64::from(self.shared.context_size);
         let batch_size = usize::try_from(self.shared.batch_size).unwrap_or(512);
-        let state = self.state.as_mut().ok_or_else(|| {
-            Error::model(crate::runtime::BACKEND, "session state lost after an error")
-        })?;
+        let state = self.state.as_mut().ok_or_else(state_lost)?;
         if i64::from(state.n_past) + tokens.len() as i64 > context_size {
             return Err(Error::model(
                 crate::runtime::BACKEND,
@@ -383,9 +379,7 @@ fn tokenize(shared: &Shared, text: &str, images: &[&Arc<Observation>]) -> Result
 
 impl TokenSession for LlamaCppSession {
     fn logits(&mut self) -> Result<&[f32], Error> {
-        let state = self.state.as_ref().ok_or_else(|| {
-            Error::model(crate::runtime::BACKEND, "session state lost after an error")
-        })?;
+        let state = self.state.as_ref().ok_or_else(state_lost)?;
         Ok(state.cell.borrow_dependent().get_logits_ith(-1))
     }
 
@@ -402,9 +396,7 @@ impl TokenSession for LlamaCppSession {
             })?;
         let result = self.decode_tokens(&[id]);
         if result.is_err() {
-            if let Some(state) = self.state.as_mut() {
-                state.forget();
-            }
+            // Dropping the context drops what its KV cache held.
             self.state = None;
         }
         result
@@ -413,13 +405,11 @@ impl TokenSession for LlamaCppSession {
 
 impl Drop for LlamaCppSession {
     fn drop(&mut self) {
-        if let Some(mut state) = self.state.take() {
-            if !self.shared.reuse_kv_cache {
-                state.forget();
-            }
-            if let Ok(mut slot) = self.shared.cache.lock() {
-                *slot = Some(state);
-            }
+        // Without KV reuse the next session forgets the cached context's contents before it evaluates.
+        if let Some(state) = self.state.take()
+            && let Ok(mut slot) = self.shared.cache.lock()
+        {
+            *slot = Some(state);
         }
     }
 }

@@ -23,11 +23,9 @@ pub(crate) fn vocabulary_of(model: &LlamaModel) -> Result<Vocabulary, Error> {
     let mut piece = Vec::with_capacity(32);
     for id in 0..n {
         let token = LlamaToken::new(id);
-        let id_u32 = u32::try_from(id).map_err(|_| Error::Vocabulary {
-            reason: format!("negative token id {id}"),
-        })?;
         if vocab.is_eog(token) {
-            eos.push(id_u32);
+            // `id` counts up from 0.
+            eos.push(id as u32);
             tokens.push(None);
             continue;
         }

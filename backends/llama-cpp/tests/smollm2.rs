@@ -7,22 +7,20 @@ use std::sync::{Arc, OnceLock};
 use ambres_core::Error;
 use ambres_core::decoding::Constraint;
 use ambres_core::model::{ChatRequest, FinishReason, Message, Sampling, TokenModel, TokenSession};
-use ambres_core::outputs::{AMBIGUITY_SCHEMA, TASK_OBJECTS_SCHEMA};
+use ambres_core::outputs::{
+    AMBIGUITY_SCHEMA, AmbiguityVerdict, SchemaOutput, TASK_OBJECTS_SCHEMA, TaskObjects,
+};
 use ambres_core::prompts;
 use ambres_core::scene::Observation;
 use ambres_llama_cpp::LlamaCppModel;
 use ambres_test_support::require_fixture;
-use common::{SMOLLM2, assert_schema_valid, builder, load, vlm};
+use common::{SMOLLM2, assert_schema_valid, builder, load};
 
 /// One shared model per test process (loading is the slow part).
 fn smollm2() -> Option<LlamaCppModel> {
     static MODEL: OnceLock<LlamaCppModel> = OnceLock::new();
     let path = ambres_test_support::fixture(SMOLLM2)?;
     Some(MODEL.get_or_init(|| load(path)).clone())
-}
-
-fn schema(text: &str) -> Constraint {
-    Constraint::JsonSchema(serde_json::from_str(text).unwrap())
 }
 
 fn argmax(values: &[f32]) -> usize {
@@ -75,7 +73,7 @@ fn vocabulary_matches_the_models_own_tokenizer() {
 #[test]
 fn greedy_generation_gives_a_fixed_continuation() {
     let Some(model) = smollm2() else { return };
-    let vlm = vlm(&model);
+    let vlm = model.clone().into_vlm();
     let request = ChatRequest::new(vec![Message::user(
         "What is the capital of France? Answer in one short sentence.",
     )])
@@ -90,7 +88,7 @@ fn greedy_generation_gives_a_fixed_continuation() {
 #[test]
 fn seeded_sampling_is_reproducible() {
     let Some(model) = smollm2() else { return };
-    let vlm = vlm(&model);
+    let vlm = model.clone().into_vlm();
     let request = |seed| {
         ChatRequest::new(vec![Message::user("Name a colour.")])
             .with_max_tokens(10)
@@ -123,9 +121,9 @@ fn kv_cache_reuse_gives_the_same_result_as_a_fresh_evaluation() {
         prompts::task_text(task)
     ))];
     let request = ChatRequest::new(turn1.clone())
-        .with_constraint(schema(TASK_OBJECTS_SCHEMA))
+        .with_constraint(TaskObjects::constraint())
         .with_max_tokens(40);
-    let reply = vlm(&reusing).generate(&request).unwrap();
+    let reply = reusing.clone().into_vlm().generate(&request).unwrap();
     assert_schema_valid(TASK_OBJECTS_SCHEMA, &reply.text);
 
     let mut turn2 = turn1;
@@ -167,7 +165,7 @@ fn kv_cache_reuse_gives_the_same_result_as_a_fresh_evaluation() {
 #[test]
 fn ambiguity_schema_replies_are_valid_for_50_tasks() {
     let Some(model) = smollm2() else { return };
-    let vlm = vlm(&model);
+    let vlm = model.clone().into_vlm();
     let objects = [
         ("red block", "blue block", "green bowl"),
         ("yellow cube", "yellow bowl", "red bowl"),
@@ -207,7 +205,7 @@ fn ambiguity_schema_replies_are_valid_for_50_tasks() {
         let ground = vlm
             .generate(
                 &ChatRequest::new(messages.clone())
-                    .with_constraint(schema(TASK_OBJECTS_SCHEMA))
+                    .with_constraint(TaskObjects::constraint())
                     .with_max_tokens(48),
             )
             .unwrap_or_else(|e| panic!("task {i} {task:?}, turn 1: {e}"));
@@ -217,7 +215,7 @@ fn ambiguity_schema_replies_are_valid_for_50_tasks() {
         let verdict = vlm
             .generate(
                 &ChatRequest::new(messages)
-                    .with_constraint(schema(AMBIGUITY_SCHEMA))
+                    .with_constraint(AmbiguityVerdict::constraint())
                     .with_sampling(Sampling::Temperature {
                         temperature: 0.7,
                         top_p: 0.95,
@@ -251,7 +249,7 @@ fn knowno_letter_logprobs_come_back_for_a_to_e() {
         .with_constraint(Constraint::Regex("[A-E]".into()))
         .with_top_logprobs(40)
         .with_max_tokens(1);
-    let reply = vlm(&model).generate(&request).unwrap();
+    let reply = model.clone().into_vlm().generate(&request).unwrap();
     assert!(
         ["A", "B", "C", "D", "E"].contains(&reply.text.as_str()),
         "{:?}",
@@ -338,7 +336,9 @@ fn images_on_a_text_only_model_are_unsupported() {
         matches!(&err, Error::Unsupported { what } if what.contains("images")),
         "{err}"
     );
-    let err = vlm(&model)
+    let err = model
+        .clone()
+        .into_vlm()
         .generate(&ChatRequest::new(messages.to_vec()))
         .unwrap_err();
     assert!(matches!(err, Error::Unsupported { .. }), "{err}");

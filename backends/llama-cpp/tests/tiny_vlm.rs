@@ -7,9 +7,10 @@ mod common;
 use std::sync::Arc;
 
 use ambres_core::Error;
-use ambres_core::decoding::Constraint;
 use ambres_core::model::{ChatRequest, Message, TokenModel, TokenSession};
-use ambres_core::outputs::{AMBIGUITY_SCHEMA, TASK_OBJECTS_SCHEMA};
+use ambres_core::outputs::{
+    AMBIGUITY_SCHEMA, AmbiguityVerdict, SchemaOutput, TASK_OBJECTS_SCHEMA, TaskObjects,
+};
 use ambres_core::pointing::{parse_points, point_constraint};
 use ambres_core::prompts;
 use ambres_core::scene::Observation;
@@ -17,7 +18,7 @@ use ambres_llama_cpp::{LlamaCppModel, media_marker_text};
 use ambres_test_support::require_fixture;
 use common::{
     SMOLLM2, TINY_MMPROJ, TINY_TEXT, TINY_TEXT_NO_TEMPLATE, UNKNOWN_ARCH, assert_schema_valid,
-    builder, vlm,
+    builder,
 };
 
 fn tiny_vlm() -> Option<LlamaCppModel> {
@@ -47,15 +48,11 @@ fn scene(seed: u8) -> Arc<Observation> {
     Arc::new(Observation::new(img).unwrap())
 }
 
-fn schema(text: &str) -> Constraint {
-    Constraint::JsonSchema(serde_json::from_str(text).unwrap())
-}
-
 #[test]
 fn the_full_dialogue_runs_with_an_image_through_mtmd() {
     let Some(model) = tiny_vlm() else { return };
     assert!(model.capabilities().images);
-    let vlm = vlm(&model);
+    let vlm = model.clone().into_vlm();
     let image = scene(0);
 
     // Turn 1: the image, then the task.
@@ -74,7 +71,7 @@ fn the_full_dialogue_runs_with_an_image_through_mtmd() {
     let ground = vlm
         .generate(
             &ChatRequest::new(dialogue.clone())
-                .with_constraint(schema(TASK_OBJECTS_SCHEMA))
+                .with_constraint(TaskObjects::constraint())
                 .with_max_tokens(64),
         )
         .unwrap();
@@ -86,7 +83,7 @@ fn the_full_dialogue_runs_with_an_image_through_mtmd() {
     let verdict = vlm
         .generate(
             &ChatRequest::new(dialogue.clone())
-                .with_constraint(schema(AMBIGUITY_SCHEMA))
+                .with_constraint(AmbiguityVerdict::constraint())
                 .with_sampling(ambres_core::model::Sampling::Temperature {
                     temperature: 0.7,
                     top_p: 0.95,
@@ -103,7 +100,7 @@ fn the_full_dialogue_runs_with_an_image_through_mtmd() {
     let resolved = vlm
         .generate(
             &ChatRequest::new(dialogue.clone())
-                .with_constraint(schema(TASK_OBJECTS_SCHEMA))
+                .with_constraint(TaskObjects::constraint())
                 .with_max_tokens(64),
         )
         .unwrap();

@@ -2,9 +2,7 @@
 #![allow(dead_code)]
 
 use std::path::PathBuf;
-use std::sync::Arc;
 
-use ambres_core::model::LocalVlm;
 use ambres_llama_cpp::{LlamaCppBuilder, LlamaCppModel};
 
 /// The SmolLM2 fixture path, relative to the fixture folder.
@@ -31,11 +29,6 @@ pub fn builder(path: PathBuf) -> LlamaCppBuilder {
 /// Loads a model with the test settings.
 pub fn load(path: PathBuf) -> LlamaCppModel {
     builder(path).build().expect("the fixture model loads")
-}
-
-/// The model wrapped in core's guided-decoding loop.
-pub fn vlm(model: &LlamaCppModel) -> LocalVlm<LlamaCppModel> {
-    LocalVlm::new(Arc::new(model.clone()))
 }
 
 /// Validates `text` against the JSON Schema `schema` (a JSON string), with the `jsonschema` crate.
