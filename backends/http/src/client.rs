@@ -459,17 +459,7 @@ impl Vlm for HttpVlm {
         .map_err(|f| f.into_error(attempts))?;
         let finish = match parsed.finish {
             WireFinish::Done(finish) => finish,
-            // As in core's local loop: hitting the limit is an error only when it left a constrained
-            // reply incomplete; an unconstrained reply (e.g. KnowNo's one-token answer) ends with `Length`.
-            WireFinish::Length => match &checker {
-                Some(checker) if checker.check(&parsed.text).is_err() => {
-                    return Err(Error::Truncated {
-                        max_tokens: request.max_tokens,
-                        partial: parsed.text,
-                    });
-                }
-                _ => FinishReason::Length,
-            },
+            WireFinish::Length => FinishReason::Length,
             WireFinish::Other(reason) => {
                 return Err(Failure::new(
                     FailureKind::Refused,
@@ -478,8 +468,19 @@ impl Vlm for HttpVlm {
                 .into_error(attempts));
             }
         };
-        if let Some(checker) = checker {
-            checker.check(&parsed.text)?;
+        if let Some(checker) = checker
+            && let Err(violation) = checker.check(&parsed.text)
+        {
+            // As in core's local loop: hitting the limit is an error only when it left a constrained
+            // reply incomplete; an unconstrained reply (e.g. KnowNo's one-token answer) ends with `Length`.
+            return Err(if finish == FinishReason::Length {
+                Error::Truncated {
+                    max_tokens: request.max_tokens,
+                    partial: parsed.text,
+                }
+            } else {
+                violation
+            });
         }
         let mut reply = ChatReply::new(parsed.text, finish);
         reply.logprobs = parsed.logprobs;

@@ -66,11 +66,8 @@ impl Checker {
                         format!("at {at}: {e}")
                     })
                     .collect();
-                if problems.is_empty() {
-                    Ok(())
-                } else {
-                    Err(violation(problems.join("; ")))
-                }
+                // Not valid, so there is at least one error.
+                Err(violation(problems.join("; ")))
             }
             Checker::Regex(regex) => {
                 if regex.is_match(text) {
