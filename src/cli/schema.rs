@@ -109,10 +109,9 @@ fn build_index(schema: &Path, vocabulary: &Arc<Vocabulary>) -> Result<TokenIndex
 }
 
 fn refused(error: Error, schema: &Path) -> CliError {
-    CliError {
-        code: 2,
-        error: anyhow::Error::new(error).context(format!("schema {} refused", schema.display())),
-    }
+    CliError::refused(
+        anyhow::Error::new(error).context(format!("schema {} refused", schema.display())),
+    )
 }
 
 fn compile(schema: &Path, tokenizer: Option<&Path>) -> Result<ExitCode, CliError> {
@@ -155,13 +154,12 @@ fn check(
     Ok(ExitCode::SUCCESS)
 }
 
-/// Whether every token is allowed in turn and EOS is allowed at the end.
+/// Whether every token is allowed in turn and the text is complete at the end (so EOS is allowed).
 fn accepts(guide: &mut Guide, tokens: &[u32]) -> bool {
     for &token in tokens {
         if guide.advance(token).is_err() {
             return false;
         }
     }
-    let eos = guide.index().vocabulary().eos_ids()[0];
-    guide.allows(eos)
+    guide.is_accepting()
 }
