@@ -372,18 +372,17 @@ impl TokenIndex {
             }
         }
         by_distance.sort_unstable();
-        let mut distinct = by_distance.iter().map(|&(d, _)| d).collect::<Vec<_>>();
-        distinct.dedup();
-        if distinct.len() > MAX_NARROWING_MASKS {
+        let distinct = by_distance.chunk_by(|a, b| a.0 == b.0).count();
+        if distinct > MAX_NARROWING_MASKS {
             return None;
         }
-        let bytes = (distinct.len() + 1) * eos_only.memory_bytes();
+        let bytes = (distinct + 1) * eos_only.memory_bytes();
         self.narrowing_bytes
             .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |held| {
                 (held + bytes <= NARROWING_BYTES_LIMIT).then_some(held + bytes)
             })
             .ok()?;
-        let mut within = Vec::with_capacity(distinct.len());
+        let mut within = Vec::with_capacity(distinct);
         let mut current = eos_only.clone();
         for group in by_distance.chunk_by(|a, b| a.0 == b.0) {
             for &(_, token) in group {
