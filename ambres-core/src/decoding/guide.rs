@@ -91,8 +91,8 @@ impl Guide {
         let after = remaining.saturating_sub(1);
         if self.ended
             || self.index.max_distance() as usize <= after
-            || self.index.max_next_distance(self.cursor, self.mask) as usize <= after
             || self.bytes_to_finish() > remaining
+            || self.index.max_next_distance(self.cursor, self.mask) as usize <= after
         {
             return mask;
         }

@@ -264,7 +264,7 @@ impl Vocabulary {
                 tokens[id as usize] = Some(content.as_bytes().to_vec());
             } else {
                 // The decoder's `▁` → space replacement applies to added tokens too (Gemma's runs of `▁`).
-                tokens[id as usize] = Some(content.replace('\u{2581}', " ").into_bytes());
+                tokens[id as usize] = Some(sentencepiece_bytes(content, false));
             }
         }
         if eos.is_empty() {

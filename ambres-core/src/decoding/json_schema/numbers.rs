@@ -152,10 +152,7 @@ fn scaled(b: &Bound) -> Option<i128> {
     if let Some(i) = integral(b.value) {
         return i.checked_mul(SCALE);
     }
-    let f = b.value.as_f64()?;
-    if !f.is_finite() || f.abs() > FLOAT_LIMIT {
-        return None;
-    }
+    let f = float_bound(b).ok()?;
     // Rust writes the shortest text that reads back as `f`, without exponent.
     let text = format!("{f}");
     let (negative, text) = match text.strip_prefix('-') {
