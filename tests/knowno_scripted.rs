@@ -53,15 +53,16 @@ async fn the_verdict_follows_the_prediction_set() {
     let objects_grounded = TaskObjects {
         task_objects: vec![],
     };
-    // p ≈ 0.25, 0.23, 0.18, 0.17, 0.17 at T = 5: threshold 1 − 0.8 = 0.2 keeps two → ambiguous.
-    let k = knowno([
+    // The same scores under two thresholds.
+    let letters = [
         ("A", -0.2),
         ("B", -0.6),
         ("C", -1.8),
         ("D", -2.0),
         ("E", -2.0),
-    ])
-    .with_qhat(0.8);
+    ];
+    // p ≈ 0.25, 0.23, 0.18, 0.17, 0.17 at T = 5: threshold 1 − 0.8 = 0.2 keeps two → ambiguous.
+    let k = knowno(letters).with_qhat(0.8);
     let mut d = Dialogue::new(obs.clone(), "Pick up the block.").with_object_list(objects());
     let v = k.classify(&mut d, &objects_grounded).await.unwrap();
     assert!(v.task_ambiguous, "{v:?}");
@@ -70,14 +71,7 @@ async fn the_verdict_follows_the_prediction_set() {
             .starts_with("Which of these do you mean: ")
     );
     // A tighter threshold (qhat 0.76 → 0.24) keeps only A → clear.
-    let k = knowno([
-        ("A", -0.2),
-        ("B", -0.6),
-        ("C", -1.8),
-        ("D", -2.0),
-        ("E", -2.0),
-    ])
-    .with_qhat(0.76);
+    let k = knowno(letters).with_qhat(0.76);
     let mut d = Dialogue::new(obs, "Pick up the block.").with_object_list(objects());
     let v = k.classify(&mut d, &objects_grounded).await.unwrap();
     assert!(!v.task_ambiguous, "{v:?}");

@@ -19,6 +19,8 @@
 mod metrics;
 mod report;
 mod runner;
+#[cfg(test)]
+pub(crate) use runner::testing;
 
 pub use metrics::{Confusion, Mean, same_set, set_iou};
 pub use report::{

@@ -409,11 +409,39 @@ pub async fn evaluate(
     Ok(EvalReport::new(run, done.into_values().collect()))
 }
 
+/// A progress listener for tests that records what it heard.
+#[cfg(test)]
+pub(crate) mod testing {
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+    use super::EvalProgress;
+
+    /// Records `start`'s arguments, counts `advance` calls and notes `finish`.
+    #[derive(Default)]
+    pub(crate) struct Counting {
+        pub(crate) started: Mutex<Option<(usize, usize)>>,
+        pub(crate) advanced: AtomicUsize,
+        pub(crate) finished: AtomicBool,
+    }
+
+    impl EvalProgress for Counting {
+        fn start(&self, total: usize, done: usize) {
+            *self.started.lock().unwrap() = Some((total, done));
+        }
+        fn advance(&self) {
+            self.advanced.fetch_add(1, Ordering::SeqCst);
+        }
+        fn finish(&self) {
+            self.finished.store(true, Ordering::SeqCst);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use std::collections::HashMap;
-    use std::sync::Mutex;
-    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::atomic::Ordering;
 
     use async_trait::async_trait;
 
@@ -492,19 +520,7 @@ mod tests {
         }
     }
 
-    #[derive(Default)]
-    struct Counting {
-        started: Mutex<Option<(usize, usize)>>,
-        advanced: AtomicUsize,
-    }
-    impl EvalProgress for Counting {
-        fn start(&self, total: usize, done: usize) {
-            *self.started.lock().unwrap() = Some((total, done));
-        }
-        fn advance(&self) {
-            self.advanced.fetch_add(1, Ordering::SeqCst);
-        }
-    }
+    use super::testing::Counting;
 
     fn dataset() -> (tempfile::TempDir, Dataset) {
         let dir = tempfile::tempdir().unwrap();

@@ -2,6 +2,7 @@ use std::collections::VecDeque;
 use std::sync::atomic::Ordering;
 
 use super::*;
+use crate::eval::testing::Counting;
 use crate::model::{Capabilities, FinishReason, StepLogprobs, TokenLogprob};
 use crate::scene::Observation;
 
@@ -336,26 +337,6 @@ async fn classification_scores_options_and_asks_about_the_set() {
         .await
         .unwrap_err();
     assert!(err.to_string().contains("object list"), "{err}");
-}
-
-/// Records what a calibration told its progress listener.
-#[derive(Default)]
-struct Counting {
-    started: Mutex<Option<(usize, usize)>>,
-    advanced: std::sync::atomic::AtomicUsize,
-    finished: std::sync::atomic::AtomicBool,
-}
-
-impl crate::eval::EvalProgress for Counting {
-    fn start(&self, total: usize, done: usize) {
-        *self.started.lock().unwrap() = Some((total, done));
-    }
-    fn advance(&self) {
-        self.advanced.fetch_add(1, Ordering::SeqCst);
-    }
-    fn finish(&self) {
-        self.finished.store(true, Ordering::SeqCst);
-    }
 }
 
 /// Two calibration tasks and the model replies that score them. The options come back in a seeded
