@@ -28,6 +28,12 @@
 //! uses for `tokenizer.ggml.pre`); SentencePiece GGUFs (Gemma) need the model's `tokenizer.json`
 //! ([`CandleBuilder::with_tokenizer`]).
 //!
+//! ## LLaVA-1.5 (vision)
+//! [`LlavaBuilder`] loads a Hugging Face llava-hf folder (`LlavaForConditionalGeneration` safetensors, CLIP
+//! ViT tower, llama language model) as a [`LlavaModel`]: images are preprocessed as `CLIPImageProcessor`
+//! does (PIL-exact resampling), encoded once per `Observation::id`, and their projected features take the
+//! place of the prompt's image token.
+//!
 //! ## LoRA
 //! [`CandleBuilder::with_lora`] merges a PEFT LoRA adapter (`adapter_config.json` + `adapter_model.safetensors`:
 //! `q/k/v/o_proj`, `gate/up/down_proj`, `lm_head`; `lora_alpha / r` or rsLoRA scaling) into the weights at
@@ -39,6 +45,7 @@
 #![deny(missing_docs)]
 
 mod gguf;
+mod llava;
 mod lora;
 mod model;
 mod runtime;
@@ -46,6 +53,7 @@ mod session;
 mod text;
 
 pub use candle_core::Device;
+pub use llava::{DEFAULT_IMAGE_CACHE, LlavaBuilder, LlavaModel, LlavaSession};
 pub use model::{CandleBuilder, CandleModel, DEFAULT_BATCH_SIZE, DEFAULT_CONTEXT_SIZE};
 pub use session::CandleSession;
 pub use text::SUPPORTED_ARCHITECTURES;

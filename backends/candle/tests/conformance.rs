@@ -1,5 +1,5 @@
 //! The conformance kit over candle: SmolLM2-135M (Q4_1 GGUF, its own template and tokenizer) and the tiny
-//! random LLaVA text model (F32 GGUF, text only in this backend). Each property loads its model afresh; a
+//! random LLaVA text model (F32 GGUF), and the same tiny LLaVA as a llava-hf safetensors folder (vision). Each property loads its model afresh; a
 //! missing fixture skips (fails under `AMBRES_REQUIRE_FIXTURES=1`).
 
 use ambres_candle::{CandleBuilder, CandleModel};
@@ -24,6 +24,19 @@ mod smollm2 {
 mod tiny_llava_text {
     fn make() -> Option<ambres_candle::CandleModel> {
         super::load("models/tiny-llava/tiny-llava-text.gguf")
+    }
+
+    ambres_test_support::token_model_conformance!(make);
+}
+
+mod tiny_llava_hf {
+    fn make() -> Option<ambres_candle::LlavaModel> {
+        let dir = ambres_test_support::fixture("models/tiny-llava/tiny-llava-hf")?;
+        Some(
+            ambres_candle::LlavaBuilder::new(dir)
+                .build()
+                .expect("the tiny llava-hf folder loads"),
+        )
     }
 
     ambres_test_support::token_model_conformance!(make);

@@ -1,0 +1,506 @@
+//! What a llava-hf folder's `config.json` (and `generation_config.json`) say, with Hugging Face's defaults,
+//! and the tensors that settings imply.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use ambres_core::Error;
+use candle_transformers::models::clip::text_model::Activation;
+use candle_transformers::models::clip::vision_model::ClipVisionConfig;
+use candle_transformers::models::llama;
+use serde_json::Value;
+
+/// Reads `name` in `dir` as JSON; `None` when the file is absent.
+pub(crate) fn read_json(dir: &Path, name: &str) -> Result<Option<Value>, Error> {
+    let path = dir.join(name);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    serde_json::from_slice(&bytes)
+        .map(Some)
+        .map_err(|e| Error::model_file(&path, format!("not JSON: {e}")))
+}
+
+/// Typed look-ups in one JSON object, with errors that name the file and the key.
+pub(crate) struct Keys<'a> {
+    pub(crate) path: &'a Path,
+    pub(crate) prefix: &'static str,
+    pub(crate) object: &'a Value,
+}
+
+impl Keys<'_> {
+    fn bad(&self, key: &str, what: &str) -> Error {
+        Error::model_file(self.path, format!("`{}{key}` must be {what}", self.prefix))
+    }
+
+    pub(crate) fn get(&self, key: &str) -> Option<&Value> {
+        self.object.get(key).filter(|v| !v.is_null())
+    }
+
+    pub(crate) fn usize_or(&self, key: &str, default: usize) -> Result<usize, Error> {
+        match self.get(key) {
+            None => Ok(default),
+            Some(v) => v
+                .as_u64()
+                .and_then(|n| usize::try_from(n).ok())
+                .filter(|&n| n > 0)
+                .ok_or_else(|| self.bad(key, "a positive integer")),
+        }
+    }
+
+    pub(crate) fn f64_or(&self, key: &str, default: f64) -> Result<f64, Error> {
+        match self.get(key) {
+            None => Ok(default),
+            Some(v) => v
+                .as_f64()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| self.bad(key, "a number")),
+        }
+    }
+
+    pub(crate) fn bool_or(&self, key: &str, default: bool) -> Result<bool, Error> {
+        match self.get(key) {
+            None => Ok(default),
+            Some(v) => v.as_bool().ok_or_else(|| self.bad(key, "true or false")),
+        }
+    }
+
+    pub(crate) fn str_or<'v>(&'v self, key: &str, default: &'v str) -> Result<&'v str, Error> {
+        match self.get(key) {
+            None => Ok(default),
+            Some(v) => v.as_str().ok_or_else(|| self.bad(key, "a string")),
+        }
+    }
+
+    /// One id or a list of ids (`eos_token_id` may be either).
+    pub(crate) fn ids(&self, key: &str) -> Result<Vec<u32>, Error> {
+        let one = |v: &Value| v.as_u64().and_then(|n| u32::try_from(n).ok());
+        match self.get(key) {
+            None => Ok(Vec::new()),
+            Some(Value::Array(items)) => items
+                .iter()
+                .map(|v| one(v).ok_or_else(|| self.bad(key, "a token id or a list of them")))
+                .collect(),
+            Some(v) => one(v)
+                .map(|id| vec![id])
+                .ok_or_else(|| self.bad(key, "a token id or a list of them")),
+        }
+    }
+}
+
+/// Where the checkpoint stores the three parts (the llava-hf naming of `transformers` before 4.52, or the
+/// later one with everything under `model.`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Naming {
+    /// `language_model.model.*`, `language_model.lm_head`, `vision_tower.*`, `multi_modal_projector.*`.
+    Classic,
+    /// `model.language_model.*`, `lm_head`, `model.vision_tower.*`, `model.multi_modal_projector.*`.
+    Nested,
+}
+
+impl Naming {
+    /// The stored name of a tensor given in the classic naming.
+    pub(crate) fn stored(self, classic: &str) -> String {
+        match self {
+            Naming::Classic => classic.to_owned(),
+            Naming::Nested => {
+                if let Some(rest) = classic.strip_prefix("language_model.model.") {
+                    format!("model.language_model.{rest}")
+                } else if let Some(rest) = classic.strip_prefix("language_model.") {
+                    rest.to_owned()
+                } else {
+                    format!("model.{classic}")
+                }
+            }
+        }
+    }
+}
+
+/// The settings of a LLaVA checkpoint this backend uses.
+#[derive(Clone, Debug)]
+pub(crate) struct LlavaConfig {
+    pub(crate) text: llama::Config,
+    pub(crate) vision: ClipVisionConfig,
+    /// The token that stands for an image (`image_token_index`).
+    pub(crate) image_token: u32,
+    /// Which of the vision tower's layer outputs feeds the projector: index into the outputs of layers
+    /// `1..=L` (`vision_feature_layer` `k` is Hugging Face's `hidden_states[k]`, whose entry 0 is the
+    /// embeddings).
+    pub(crate) feature_layer: usize,
+    /// `vision_feature_select_strategy: full` keeps the class token's row; `default` drops it.
+    pub(crate) keep_class_token: bool,
+    pub(crate) eos: Vec<u32>,
+}
+
+impl LlavaConfig {
+    /// Image positions one image takes in the prompt.
+    pub(crate) fn image_positions(&self) -> usize {
+        let side = self.vision.image_size / self.vision.patch_size;
+        side * side + usize::from(self.keep_class_token)
+    }
+
+    /// Reads `config.json` (required) and `generation_config.json` (optional) in `dir`.
+    ///
+    /// Keys absent from the file take Hugging Face's defaults (`LlavaConfig`, `LlamaConfig`,
+    /// `CLIPVisionConfig`), as `transformers` does; real llava-hf configs rely on them. The `text_config` and
+    /// `vision_config` objects themselves are required.
+    pub(crate) fn read(dir: &Path) -> Result<Self, Error> {
+        let path = dir.join("config.json");
+        let json = read_json(dir, "config.json")?.ok_or_else(|| {
+            Error::model_file(&path, "missing: a llava-hf folder has config.json")
+        })?;
+        let top = Keys {
+            path: &path,
+            prefix: "",
+            object: &json,
+        };
+        let model_type = top.str_or("model_type", "")?;
+        if model_type != "llava" {
+            return Err(Error::unsupported(format!(
+                "model_type `{model_type}` ({}): the candle LLaVA loader reads `llava` (LLaVA-1.5, llava-hf)",
+                path.display()
+            )));
+        }
+        let section = |key: &'static str, prefix: &'static str| {
+            json.get(key)
+                .filter(|v| v.is_object())
+                .map(|object| Keys {
+                    path: &path,
+                    prefix,
+                    object,
+                })
+                .ok_or_else(|| Error::model_file(&path, format!("missing key `{key}` (an object)")))
+        };
+        let t = section("text_config", "text_config.")?;
+        let v = section("vision_config", "vision_config.")?;
+
+        let text_type = t.str_or("model_type", "llama")?;
+        if text_type != "llama" {
+            return Err(Error::unsupported(format!(
+                "text_config.model_type `{text_type}` ({}): the candle LLaVA loader runs llama language models",
+                path.display()
+            )));
+        }
+        if t.get("rope_scaling").is_some() {
+            return Err(Error::unsupported(format!(
+                "text_config.rope_scaling ({}): the candle LLaVA loader runs unscaled rotary positions",
+                path.display()
+            )));
+        }
+        let heads = t.usize_or("num_attention_heads", 32)?;
+        let hidden = t.usize_or("hidden_size", 4096)?;
+        if hidden % heads != 0 || (hidden / heads) % 2 != 0 {
+            return Err(Error::model_file(
+                &path,
+                format!(
+                    "text_config.hidden_size {hidden} does not split into {heads} heads of even width"
+                ),
+            ));
+        }
+        let kv_heads = t.usize_or("num_key_value_heads", heads)?;
+        if heads % kv_heads != 0 {
+            return Err(Error::model_file(
+                &path,
+                format!(
+                    "text_config.num_key_value_heads {kv_heads} does not divide num_attention_heads {heads}"
+                ),
+            ));
+        }
+        let tie = t.bool_or(
+            "tie_word_embeddings",
+            top.bool_or("tie_word_embeddings", false)?,
+        )?;
+        let text = llama::Config {
+            hidden_size: hidden,
+            intermediate_size: t.usize_or("intermediate_size", 11008)?,
+            vocab_size: t.usize_or("vocab_size", 32000)?,
+            num_hidden_layers: t.usize_or("num_hidden_layers", 32)?,
+            num_attention_heads: heads,
+            num_key_value_heads: kv_heads,
+            use_flash_attn: false,
+            rms_norm_eps: t.f64_or("rms_norm_eps", 1e-6)?,
+            rope_theta: t.f64_or("rope_theta", 10000.0)? as f32,
+            bos_token_id: None,
+            eos_token_id: None,
+            rope_scaling: None,
+            max_position_embeddings: t.usize_or("max_position_embeddings", 2048)?,
+            tie_word_embeddings: tie,
+        };
+
+        let act = v.str_or("hidden_act", "quick_gelu")?;
+        if act != "quick_gelu" {
+            return Err(Error::unsupported(format!(
+                "vision_config.hidden_act `{act}` ({}): candle's CLIP vision tower uses quick_gelu",
+                path.display()
+            )));
+        }
+        let eps = v.f64_or("layer_norm_eps", 1e-5)?;
+        if (eps - 1e-5).abs() > 1e-12 {
+            return Err(Error::unsupported(format!(
+                "vision_config.layer_norm_eps {eps} ({}): candle's CLIP vision tower uses 1e-5",
+                path.display()
+            )));
+        }
+        let channels = v.usize_or("num_channels", 3)?;
+        if channels != 3 {
+            return Err(Error::unsupported(format!(
+                "vision_config.num_channels {channels} ({}): images are RGB",
+                path.display()
+            )));
+        }
+        let vision_width = v.usize_or("hidden_size", 768)?;
+        let vision_heads = v.usize_or("num_attention_heads", 12)?;
+        if vision_width % vision_heads != 0 {
+            return Err(Error::model_file(
+                &path,
+                format!(
+                    "vision_config.hidden_size {vision_width} does not split into {vision_heads} heads"
+                ),
+            ));
+        }
+        let image_size = v.usize_or("image_size", 224)?;
+        let patch_size = v.usize_or("patch_size", 32)?;
+        if image_size % patch_size != 0 {
+            return Err(Error::model_file(
+                &path,
+                format!(
+                    "vision_config.image_size {image_size} is not a multiple of patch_size {patch_size}"
+                ),
+            ));
+        }
+        let vision = ClipVisionConfig {
+            embed_dim: vision_width,
+            activation: Activation::QuickGelu,
+            intermediate_size: v.usize_or("intermediate_size", 3072)?,
+            num_hidden_layers: v.usize_or("num_hidden_layers", 12)?,
+            num_attention_heads: vision_heads,
+            projection_dim: v.usize_or("projection_dim", 512)?,
+            num_channels: 3,
+            image_size,
+            patch_size,
+        };
+
+        let act = top.str_or("projector_hidden_act", "gelu")?;
+        if act != "gelu" {
+            return Err(Error::unsupported(format!(
+                "projector_hidden_act `{act}` ({}): the LLaVA-1.5 projector is linear → gelu → linear",
+                path.display()
+            )));
+        }
+        let layers = vision.num_hidden_layers as i64;
+        let feature_layer = match top.get("vision_feature_layer") {
+            None => -2,
+            Some(Value::Number(n)) if n.as_i64().is_some() => n.as_i64().unwrap_or_default(),
+            Some(Value::Array(_)) => {
+                return Err(Error::unsupported(format!(
+                    "a list of vision_feature_layer values ({}): one layer is supported",
+                    path.display()
+                )));
+            }
+            Some(_) => return Err(top.bad("vision_feature_layer", "an integer")),
+        };
+        let index = if feature_layer < 0 {
+            feature_layer + layers + 1
+        } else {
+            feature_layer
+        };
+        if !(1..=layers).contains(&index) {
+            return Err(Error::model_file(
+                &path,
+                format!(
+                    "vision_feature_layer {feature_layer} picks hidden state {index} of a {layers}-layer tower \
+                     (1..={layers} are layer outputs; 0, the embeddings, is not supported)"
+                ),
+            ));
+        }
+        let keep_class_token = match top.str_or("vision_feature_select_strategy", "default")? {
+            "default" => false,
+            "full" => true,
+            other => {
+                return Err(Error::unsupported(format!(
+                    "vision_feature_select_strategy `{other}` ({}): `default` or `full`",
+                    path.display()
+                )));
+            }
+        };
+        let image_token = match top.get("image_token_index").or(top.get("image_token_id")) {
+            None => 32000,
+            Some(v) => v
+                .as_u64()
+                .and_then(|n| u32::try_from(n).ok())
+                .ok_or_else(|| top.bad("image_token_index", "a token id"))?,
+        };
+        let mut eos = t.ids("eos_token_id")?;
+        let generation_path = dir.join("generation_config.json");
+        if let Some(generation) = read_json(dir, "generation_config.json")? {
+            let g = Keys {
+                path: &generation_path,
+                prefix: "",
+                object: &generation,
+            };
+            for id in g.ids("eos_token_id")? {
+                if !eos.contains(&id) {
+                    eos.push(id);
+                }
+            }
+        }
+        Ok(LlavaConfig {
+            text,
+            vision,
+            image_token,
+            feature_layer: usize::try_from(index - 1).unwrap_or_default(),
+            keep_class_token,
+            eos,
+        })
+    }
+
+    /// Every tensor the model reads, in the classic naming, with its shape.
+    pub(crate) fn expected_tensors(&self) -> Vec<(String, Vec<usize>)> {
+        let t = &self.text;
+        let (h, i, v) = (t.hidden_size, t.intermediate_size, t.vocab_size);
+        let head = h / t.num_attention_heads;
+        let kv = t.num_key_value_heads * head;
+        let mut out = vec![
+            (
+                "language_model.model.embed_tokens.weight".to_owned(),
+                vec![v, h],
+            ),
+            ("language_model.model.norm.weight".to_owned(), vec![h]),
+        ];
+        if !t.tie_word_embeddings {
+            out.push(("language_model.lm_head.weight".to_owned(), vec![v, h]));
+        }
+        for l in 0..t.num_hidden_layers {
+            let p = format!("language_model.model.layers.{l}");
+            for (name, shape) in [
+                ("input_layernorm.weight", vec![h]),
+                ("post_attention_layernorm.weight", vec![h]),
+                ("self_attn.q_proj.weight", vec![h, h]),
+                ("self_attn.k_proj.weight", vec![kv, h]),
+                ("self_attn.v_proj.weight", vec![kv, h]),
+                ("self_attn.o_proj.weight", vec![h, h]),
+                ("mlp.gate_proj.weight", vec![i, h]),
+                ("mlp.up_proj.weight", vec![i, h]),
+                ("mlp.down_proj.weight", vec![h, i]),
+            ] {
+                out.push((format!("{p}.{name}"), shape));
+            }
+        }
+        let c = &self.vision;
+        let (w, vi, p) = (c.embed_dim, c.intermediate_size, c.patch_size);
+        let positions = (c.image_size / p).pow(2) + 1;
+        let vm = "vision_tower.vision_model";
+        for (name, shape) in [
+            ("embeddings.patch_embedding.weight", vec![w, 3, p, p]),
+            ("embeddings.class_embedding", vec![w]),
+            ("embeddings.position_embedding.weight", vec![positions, w]),
+            ("pre_layrnorm.weight", vec![w]),
+            ("pre_layrnorm.bias", vec![w]),
+            ("post_layernorm.weight", vec![w]),
+            ("post_layernorm.bias", vec![w]),
+        ] {
+            out.push((format!("{vm}.{name}"), shape));
+        }
+        for l in 0..c.num_hidden_layers {
+            let p = format!("{vm}.encoder.layers.{l}");
+            for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+                out.push((format!("{p}.self_attn.{proj}.weight"), vec![w, w]));
+                out.push((format!("{p}.self_attn.{proj}.bias"), vec![w]));
+            }
+            for norm in ["layer_norm1", "layer_norm2"] {
+                out.push((format!("{p}.{norm}.weight"), vec![w]));
+                out.push((format!("{p}.{norm}.bias"), vec![w]));
+            }
+            out.push((format!("{p}.mlp.fc1.weight"), vec![vi, w]));
+            out.push((format!("{p}.mlp.fc1.bias"), vec![vi]));
+            out.push((format!("{p}.mlp.fc2.weight"), vec![w, vi]));
+            out.push((format!("{p}.mlp.fc2.bias"), vec![w]));
+        }
+        for (name, shape) in [
+            ("linear_1.weight", vec![h, w]),
+            ("linear_1.bias", vec![h]),
+            ("linear_2.weight", vec![h, h]),
+            ("linear_2.bias", vec![h]),
+        ] {
+            out.push((format!("multi_modal_projector.{name}"), shape));
+        }
+        out
+    }
+
+    /// Checks that every tensor the settings imply is stored with its shape (candle's loaders would
+    /// otherwise fail deep inside, or panic), and finds the naming the checkpoint uses.
+    pub(crate) fn check_tensors(
+        &self,
+        stored: &HashMap<String, Vec<usize>>,
+        origin: &Path,
+    ) -> Result<Naming, Error> {
+        let naming = if stored.contains_key("model.language_model.embed_tokens.weight") {
+            Naming::Nested
+        } else {
+            Naming::Classic
+        };
+        for (name, shape) in self.expected_tensors() {
+            let name = naming.stored(&name);
+            match stored.get(&name) {
+                None => {
+                    return Err(Error::model_file(
+                        origin,
+                        format!("missing tensor `{name}` (config.json implies it)"),
+                    ));
+                }
+                Some(have) if *have != shape => {
+                    return Err(Error::model_file(
+                        origin,
+                        format!(
+                            "tensor `{name}` has shape {have:?}, but config.json implies {shape:?}"
+                        ),
+                    ));
+                }
+                Some(_) => {}
+            }
+        }
+        Ok(naming)
+    }
+}
+
+/// The safetensors files of a folder: the shards listed by `model.safetensors.index.json`, else
+/// `model.safetensors`.
+pub(crate) fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, Error> {
+    let index_path = dir.join("model.safetensors.index.json");
+    if let Some(index) = read_json(dir, "model.safetensors.index.json")? {
+        let map = index
+            .get("weight_map")
+            .and_then(Value::as_object)
+            .ok_or_else(|| {
+                Error::model_file(&index_path, "missing key `weight_map` (an object)")
+            })?;
+        let mut files: Vec<PathBuf> = Vec::new();
+        for file in map.values() {
+            let name = file.as_str().ok_or_else(|| {
+                Error::model_file(&index_path, "`weight_map` values must be file names")
+            })?;
+            let path = dir.join(name);
+            if !files.contains(&path) {
+                files.push(path);
+            }
+        }
+        for path in &files {
+            if !path.is_file() {
+                return Err(Error::model_file(
+                    path,
+                    "missing: model.safetensors.index.json lists it",
+                ));
+            }
+        }
+        return Ok(files);
+    }
+    let single = dir.join("model.safetensors");
+    if !single.is_file() {
+        return Err(Error::model_file(
+            &single,
+            "missing: no model.safetensors or model.safetensors.index.json in the folder",
+        ));
+    }
+    Ok(vec![single])
+}

@@ -1,0 +1,454 @@
+//! `CLIPImageProcessor`'s preprocessing, from `preprocessor_config.json`: resize (the shortest edge, or to a
+//! fixed size) with PIL's resampling, centre crop, rescale, normalize, channels first.
+//!
+//! The resampling is PIL's `Image.resize` (what `transformers` calls): a separable convolution, horizontal pass
+//! then vertical, each rounding to 8 bits, with the filter's support widened by the scale when shrinking
+//! (antialiasing) and 22-bit fixed-point weights. Reproducing it exactly makes the pixel values bit-identical
+//! to the reference's, which the tests check against values PIL computed.
+
+use std::path::Path;
+
+use ambres_core::Error;
+use image::RgbImage;
+use serde_json::Value;
+
+use super::config::{Keys, read_json};
+
+/// OpenAI CLIP's mean and std (`CLIPImageProcessor`'s defaults), written as published.
+#[allow(clippy::excessive_precision)]
+const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
+#[allow(clippy::excessive_precision)]
+const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
+
+/// PIL's resampling filters that the processor may name (`resample`: 2 bilinear, 3 bicubic).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Filter {
+    Bilinear,
+    Bicubic,
+}
+
+impl Filter {
+    fn support(self) -> f64 {
+        match self {
+            Filter::Bilinear => 1.0,
+            Filter::Bicubic => 2.0,
+        }
+    }
+
+    fn weight(self, x: f64) -> f64 {
+        let x = x.abs();
+        match self {
+            Filter::Bilinear => (1.0 - x).max(0.0),
+            Filter::Bicubic => {
+                const A: f64 = -0.5;
+                if x < 1.0 {
+                    ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+                } else if x < 2.0 {
+                    (((x - 5.0) * x + 8.0) * x - 4.0) * A
+                } else {
+                    0.0
+                }
+            }
+        }
+    }
+}
+
+/// How the image is resized before the crop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Resize {
+    /// The shortest edge to this length, the other by the aspect ratio (truncated).
+    ShortestEdge(u32),
+    /// To exactly this height and width.
+    Exact { height: u32, width: u32 },
+}
+
+/// The preprocessing of one model.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct Preprocess {
+    pub(crate) resize: Option<(Resize, Filter)>,
+    /// Centre crop to (height, width).
+    pub(crate) crop: Option<(u32, u32)>,
+    pub(crate) rescale: Option<f64>,
+    pub(crate) normalize: Option<([f32; 3], [f32; 3])>,
+    /// The side of the square the vision tower takes.
+    pub(crate) side: u32,
+}
+
+fn size_of(keys: &Keys<'_>, key: &str) -> Result<Option<Value>, Error> {
+    Ok(keys.get(key).cloned())
+}
+
+fn positive(path: &Path, key: &str, v: Option<&Value>) -> Result<u32, Error> {
+    v.and_then(Value::as_u64)
+        .and_then(|n| u32::try_from(n).ok())
+        .filter(|&n| n > 0)
+        .ok_or_else(|| Error::model_file(path, format!("`{key}` must be a positive integer")))
+}
+
+fn three(path: &Path, key: &str, v: Option<&Value>, default: [f32; 3]) -> Result<[f32; 3], Error> {
+    let Some(v) = v.filter(|v| !v.is_null()) else {
+        return Ok(default);
+    };
+    let bad = || Error::model_file(path, format!("`{key}` must be three numbers (or one)"));
+    match v {
+        Value::Number(n) => n.as_f64().map(|x| [x as f32; 3]).ok_or_else(bad),
+        Value::Array(items) if items.len() == 3 => {
+            let mut out = [0.0f32; 3];
+            for (o, item) in out.iter_mut().zip(items) {
+                *o = item.as_f64().ok_or_else(bad)? as f32;
+            }
+            Ok(out)
+        }
+        _ => Err(bad()),
+    }
+}
+
+impl Preprocess {
+    /// Reads `preprocessor_config.json` in `dir` (required) for a tower that takes `side`×`side` images.
+    /// Absent keys take `CLIPImageProcessor`'s defaults (resize the shortest edge to 224, bicubic, centre
+    /// crop 224, rescale 1/255, CLIP mean and std).
+    pub(crate) fn read(dir: &Path, side: usize) -> Result<Self, Error> {
+        let path = dir.join("preprocessor_config.json");
+        let json = read_json(dir, "preprocessor_config.json")?.ok_or_else(|| {
+            Error::model_file(
+                &path,
+                "missing: a llava-hf folder has preprocessor_config.json",
+            )
+        })?;
+        let keys = Keys {
+            path: &path,
+            prefix: "",
+            object: &json,
+        };
+        let side = u32::try_from(side)
+            .map_err(|_| Error::model_file(&path, "the vision tower's image size is too large"))?;
+        let resize = if keys.bool_or("do_resize", true)? {
+            let filter = match keys.get("resample").map(Value::as_u64) {
+                None => Filter::Bicubic,
+                Some(Some(3)) => Filter::Bicubic,
+                Some(Some(2)) => Filter::Bilinear,
+                Some(other) => {
+                    return Err(Error::unsupported(format!(
+                        "`resample` {} ({}): bilinear (2) and bicubic (3) are supported",
+                        other.map_or("?".to_owned(), |n| n.to_string()),
+                        path.display()
+                    )));
+                }
+            };
+            let size = size_of(&keys, "size")?;
+            let resize = match size.as_ref() {
+                None => Resize::ShortestEdge(224),
+                Some(Value::Number(_)) => {
+                    Resize::ShortestEdge(positive(&path, "size", size.as_ref())?)
+                }
+                Some(Value::Object(o)) if o.contains_key("shortest_edge") => Resize::ShortestEdge(
+                    positive(&path, "size.shortest_edge", o.get("shortest_edge"))?,
+                ),
+                Some(Value::Object(o)) => Resize::Exact {
+                    height: positive(&path, "size.height", o.get("height"))?,
+                    width: positive(&path, "size.width", o.get("width"))?,
+                },
+                Some(_) => {
+                    return Err(Error::model_file(
+                        &path,
+                        "`size` must be a number, {shortest_edge} or {height, width}",
+                    ));
+                }
+            };
+            Some((resize, filter))
+        } else {
+            None
+        };
+        let crop = if keys.bool_or("do_center_crop", true)? {
+            let crop = size_of(&keys, "crop_size")?;
+            Some(match crop.as_ref() {
+                None => (224, 224),
+                Some(Value::Number(_)) => {
+                    let n = positive(&path, "crop_size", crop.as_ref())?;
+                    (n, n)
+                }
+                Some(Value::Object(o)) => (
+                    positive(&path, "crop_size.height", o.get("height"))?,
+                    positive(&path, "crop_size.width", o.get("width"))?,
+                ),
+                Some(_) => {
+                    return Err(Error::model_file(
+                        &path,
+                        "`crop_size` must be a number or {height, width}",
+                    ));
+                }
+            })
+        } else {
+            None
+        };
+        let rescale = if keys.bool_or("do_rescale", true)? {
+            Some(keys.f64_or("rescale_factor", 1.0 / 255.0)?)
+        } else {
+            None
+        };
+        let normalize = if keys.bool_or("do_normalize", true)? {
+            let mean = three(&path, "image_mean", keys.get("image_mean"), CLIP_MEAN)?;
+            let std = three(&path, "image_std", keys.get("image_std"), CLIP_STD)?;
+            if std.contains(&0.0) {
+                return Err(Error::model_file(&path, "`image_std` must not hold a zero"));
+            }
+            Some((mean, std))
+        } else {
+            None
+        };
+        let out = match (crop, resize) {
+            (Some(c), _) => Some(c),
+            (None, Some((Resize::Exact { height, width }, _))) => Some((height, width)),
+            (None, _) => None,
+        };
+        if out != Some((side, side)) {
+            return Err(Error::model_file(
+                &path,
+                format!(
+                    "the preprocessing gives {} images, but the vision tower takes {side}x{side}",
+                    out.map_or("variable-size".to_owned(), |(h, w)| format!("{w}x{h}"))
+                ),
+            ));
+        }
+        Ok(Preprocess {
+            resize,
+            crop,
+            rescale,
+            normalize,
+            side,
+        })
+    }
+
+    /// `image` as pixel values `[3, side, side]`, channels first, row-major.
+    pub(crate) fn pixels(&self, image: &RgbImage) -> Result<Vec<f32>, Error> {
+        if image.width() == 0 || image.height() == 0 {
+            return Err(Error::image("the image is empty", None));
+        }
+        let resized = match self.resize {
+            None => image.clone(),
+            Some((resize, filter)) => {
+                let (w, h) = (image.width(), image.height());
+                let (height, width) = match resize {
+                    Resize::Exact { height, width } => (height, width),
+                    Resize::ShortestEdge(short) => {
+                        let (s, l) = (w.min(h), w.max(h));
+                        let long = (f64::from(short) * f64::from(l) / f64::from(s)) as u32;
+                        if w <= h { (long, short) } else { (short, long) }
+                    }
+                };
+                resample(image, width.max(1), height.max(1), filter)
+            }
+        };
+        let (crop_h, crop_w) = self.crop.unwrap_or((resized.height(), resized.width()));
+        let top = (i64::from(resized.height()) - i64::from(crop_h)).div_euclid(2);
+        let left = (i64::from(resized.width()) - i64::from(crop_w)).div_euclid(2);
+        let side = self.side as usize;
+        let mut out = vec![0.0f32; 3 * side * side];
+        for y in 0..crop_h as usize {
+            for x in 0..crop_w as usize {
+                let (sy, sx) = (top + y as i64, left + x as i64);
+                // Outside the resized image (a crop larger than it) the reference pads with zeros.
+                let pixel = if sy >= 0
+                    && sx >= 0
+                    && sy < i64::from(resized.height())
+                    && sx < i64::from(resized.width())
+                {
+                    resized.get_pixel(sx as u32, sy as u32).0
+                } else {
+                    [0; 3]
+                };
+                for c in 0..3 {
+                    let mut v = match self.rescale {
+                        Some(f) => (f64::from(pixel[c]) * f) as f32,
+                        None => f32::from(pixel[c]),
+                    };
+                    if let Some((mean, std)) = &self.normalize {
+                        v = (v - mean[c]) / std[c];
+                    }
+                    out[(c * side + y) * side + x] = v;
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// PIL's fixed-point weights for resampling `in_size` samples to `out_size`: per output sample, the first
+/// input index and the weights.
+fn coefficients(in_size: u32, out_size: u32, filter: Filter) -> Vec<(usize, Vec<i64>)> {
+    const PRECISION: f64 = (1u64 << PRECISION_BITS) as f64;
+    let scale = f64::from(in_size) / f64::from(out_size);
+    let filter_scale = scale.max(1.0);
+    let support = filter.support() * filter_scale;
+    (0..out_size)
+        .map(|xx| {
+            let centre = (f64::from(xx) + 0.5) * scale;
+            // C's (int) casts truncate toward zero.
+            let xmin = ((centre - support + 0.5) as i64).max(0) as usize;
+            let xmax = ((centre + support + 0.5) as i64).min(i64::from(in_size)) as usize;
+            let weights: Vec<f64> = (xmin..xmax.max(xmin))
+                .map(|x| filter.weight((x as f64 - centre + 0.5) / filter_scale))
+                .collect();
+            let total: f64 = weights.iter().sum();
+            let fixed = weights
+                .iter()
+                .map(|w| {
+                    let w = if total == 0.0 { *w } else { w / total };
+                    if w < 0.0 {
+                        (-0.5 + w * PRECISION) as i64
+                    } else {
+                        (0.5 + w * PRECISION) as i64
+                    }
+                })
+                .collect();
+            (xmin, fixed)
+        })
+        .collect()
+}
+
+const PRECISION_BITS: u32 = 32 - 8 - 2;
+
+fn clip8(sum: i64) -> u8 {
+    (sum >> PRECISION_BITS).clamp(0, 255) as u8
+}
+
+/// PIL's `Image.resize(size, resample)` on an RGB image (no reducing gap).
+pub(crate) fn resample(image: &RgbImage, width: u32, height: u32, filter: Filter) -> RgbImage {
+    let horizontal = if width != image.width() {
+        let k = coefficients(image.width(), width, filter);
+        let mut out = RgbImage::new(width, image.height());
+        for y in 0..image.height() {
+            for (xx, (xmin, weights)) in k.iter().enumerate() {
+                let mut sums = [1i64 << (PRECISION_BITS - 1); 3];
+                for (i, w) in weights.iter().enumerate() {
+                    let p = image.get_pixel((xmin + i) as u32, y).0;
+                    for c in 0..3 {
+                        sums[c] += i64::from(p[c]) * w;
+                    }
+                }
+                out.put_pixel(xx as u32, y, image::Rgb(sums.map(clip8)));
+            }
+        }
+        out
+    } else {
+        image.clone()
+    };
+    if height == horizontal.height() {
+        return horizontal;
+    }
+    let k = coefficients(horizontal.height(), height, filter);
+    let mut out = RgbImage::new(width, height);
+    for (yy, (ymin, weights)) in k.iter().enumerate() {
+        for x in 0..width {
+            let mut sums = [1i64 << (PRECISION_BITS - 1); 3];
+            for (i, w) in weights.iter().enumerate() {
+                let p = horizontal.get_pixel(x, (ymin + i) as u32).0;
+                for c in 0..3 {
+                    sums[c] += i64::from(p[c]) * w;
+                }
+            }
+            out.put_pixel(x, yy as u32, image::Rgb(sums.map(clip8)));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, json: &str) {
+        std::fs::write(dir.join("preprocessor_config.json"), json).unwrap();
+    }
+
+    #[test]
+    fn resampling_to_the_same_size_changes_nothing_and_constant_images_stay_constant() {
+        let image = RgbImage::from_fn(7, 5, |x, y| image::Rgb([x as u8 * 30, y as u8 * 40, 9]));
+        assert_eq!(resample(&image, 7, 5, Filter::Bicubic), image);
+        let flat = RgbImage::from_pixel(9, 6, image::Rgb([200, 17, 0]));
+        for filter in [Filter::Bilinear, Filter::Bicubic] {
+            let out = resample(&flat, 4, 11, filter);
+            assert_eq!((out.width(), out.height()), (4, 11));
+            assert!(out.pixels().all(|p| p.0 == [200, 17, 0]), "{filter:?}");
+        }
+    }
+
+    #[test]
+    fn shortest_edge_resize_then_centre_crop_then_normalize() {
+        let dir = tempfile::tempdir().unwrap();
+        write(
+            dir.path(),
+            r#"{"size": {"shortest_edge": 4}, "crop_size": {"height": 4, "width": 4},
+                "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.25, 1.0]}"#,
+        );
+        let p = Preprocess::read(dir.path(), 4).unwrap();
+        // A 12x4 image, already 4 high: the width stays 12, the crop keeps columns 4..8.
+        let image = RgbImage::from_fn(12, 4, |x, _| {
+            image::Rgb([if (4..8).contains(&x) { 255 } else { 0 }, 0, 255])
+        });
+        let v = p.pixels(&image).unwrap();
+        assert_eq!(v.len(), 3 * 16);
+        assert!(
+            v[..16].iter().all(|&r| (r - 1.0).abs() < 1e-6),
+            "red: (1 - 0.5) / 0.5"
+        );
+        assert!(
+            v[16..32].iter().all(|&g| (g + 2.0).abs() < 1e-6),
+            "green: (0 - 0.5) / 0.25"
+        );
+        assert!(
+            v[32..].iter().all(|&b| (b - 0.5).abs() < 1e-6),
+            "blue: (1 - 0.5) / 1"
+        );
+    }
+
+    #[test]
+    fn bad_preprocessor_configs_are_typed_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let err = Preprocess::read(dir.path(), 32).unwrap_err();
+        assert!(matches!(err, Error::ModelFile { .. }), "{err}");
+        assert!(err.to_string().contains("missing"), "{err}");
+        for (json, needle) in [
+            ("{", "not JSON"),
+            (
+                r#"{"size": {"shortest_edge": 32}, "crop_size": 16}"#,
+                "takes 32x32",
+            ),
+            (
+                r#"{"size": {"shortest_edge": 32}, "do_center_crop": false}"#,
+                "variable-size",
+            ),
+            (
+                r#"{"size": {"shortest_edge": -3}, "crop_size": 32}"#,
+                "size.shortest_edge",
+            ),
+            (
+                r#"{"size": 32, "crop_size": 32, "image_mean": [1, 2]}"#,
+                "image_mean",
+            ),
+            (
+                r#"{"size": 32, "crop_size": 32, "image_std": [1, 0, 1]}"#,
+                "zero",
+            ),
+            (
+                r#"{"size": 32, "crop_size": 32, "do_rescale": "yes"}"#,
+                "do_rescale",
+            ),
+        ] {
+            write(dir.path(), json);
+            let err = Preprocess::read(dir.path(), 32).unwrap_err();
+            assert!(matches!(err, Error::ModelFile { .. }), "{json}: {err}");
+            assert!(err.to_string().contains(needle), "{json}: {err}");
+        }
+        write(
+            dir.path(),
+            r#"{"size": 32, "crop_size": 32, "resample": 1}"#,
+        );
+        let err = Preprocess::read(dir.path(), 32).unwrap_err();
+        assert!(matches!(err, Error::Unsupported { .. }), "{err}");
+        write(dir.path(), r#"{"size": 32, "crop_size": 32}"#);
+        let p = Preprocess::read(dir.path(), 32).unwrap();
+        let err = p.pixels(&RgbImage::new(0, 3)).unwrap_err();
+        assert!(matches!(err, Error::Image { .. }), "{err}");
+    }
+}
