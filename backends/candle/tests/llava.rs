@@ -471,3 +471,226 @@ fn bad_folders_are_typed_errors_that_name_the_problem() {
     assert!(matches!(err, Error::Config { .. }), "{err}");
     assert!(err.to_string().contains("positions"), "{err}");
 }
+
+/// A copy of the GGUF at `from` with each tensor passed through `edit(name, tensor)` (all F32).
+fn rewrite_gguf(
+    from: &Path,
+    to: &Path,
+    edit: &dyn Fn(&str, candle_core::Tensor) -> candle_core::Tensor,
+) {
+    use candle_core::quantized::{GgmlDType, QTensor, gguf_file};
+    let cpu = candle_core::Device::Cpu;
+    let mut file = std::fs::File::open(from).unwrap();
+    let content = gguf_file::Content::read(&mut file).unwrap();
+    let mut names: Vec<&String> = content.tensor_infos.keys().collect();
+    names.sort();
+    let tensors: Vec<(&str, QTensor)> = names
+        .iter()
+        .map(|name| {
+            let t = content.tensor(&mut file, name, &cpu).unwrap();
+            let t = edit(name, t.dequantize(&cpu).unwrap());
+            (
+                name.as_str(),
+                QTensor::quantize(&t, GgmlDType::F32).unwrap(),
+            )
+        })
+        .collect();
+    let metadata: Vec<(&str, &gguf_file::Value)> = content
+        .metadata
+        .iter()
+        .map(|(k, v)| (k.as_str(), v))
+        .collect();
+    let refs: Vec<(&str, &QTensor)> = tensors.iter().map(|(n, t)| (*n, t)).collect();
+    gguf_file::write(&mut std::fs::File::create(to).unwrap(), &metadata, &refs).unwrap();
+}
+
+/// The colour of the uniform test image, and its normalized value per channel (CLIP mean and std).
+const UNIFORM: [u8; 3] = [200, 60, 30];
+
+#[allow(clippy::excessive_precision)]
+fn normalized(colour: [u8; 3]) -> [f32; 3] {
+    let (mean, std) = (
+        [0.481_454_66f32, 0.457_827_5, 0.408_210_73],
+        [0.268_629_54f32, 0.261_302_58, 0.275_777_11],
+    );
+    [0, 1, 2].map(|c| (f32::from(colour[c]) / 255.0 - mean[c]) / std[c])
+}
+
+/// The tiny pair changed so that llama.cpp's class-token placement cannot matter for a uniform image, and
+/// so that the image moves the logits a lot:
+/// - every position embedding row equal, and the class embedding equal to the patch embedding of a
+///   [`UNIFORM`] patch: all 17 tokens entering the tower are then the same vector, in whatever order, and
+///   every row out of it is the same;
+/// - the language model's constant embedding dimension × 0.05 and its attention value and output × 3 (as
+///   `tiny_parity.rs` does), so the context — here the image — reaches the logits.
+///
+/// Returns (llava-hf folder, text GGUF, mmproj GGUF).
+fn bug_neutral_copies(
+    hf: &Path,
+    text: &Path,
+    mmproj: &Path,
+    out: &Path,
+) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
+    use candle_core::{D, Tensor};
+    let value = normalized(UNIFORM);
+    let class_token = |patch_weights: &Tensor| -> Tensor {
+        // [width, 3, p, p] · the uniform patch = Σ over the patch of each channel's weights × its value.
+        let per_channel = patch_weights
+            .sum(D::Minus1)
+            .unwrap()
+            .sum(D::Minus1)
+            .unwrap();
+        let v = Tensor::new(&value, patch_weights.device()).unwrap();
+        per_channel
+            .broadcast_mul(&v)
+            .unwrap()
+            .sum(D::Minus1)
+            .unwrap()
+    };
+    let same_rows = |positions: &Tensor| -> Tensor {
+        let row = positions.narrow(0, 0, 1).unwrap();
+        row.broadcast_as(positions.shape())
+            .unwrap()
+            .contiguous()
+            .unwrap()
+    };
+    let context = |name: &str, t: Tensor, embeddings: &str, v: &str, o: &str| -> Tensor {
+        if name == embeddings {
+            let columns = t.dims()[1];
+            let mut factors = vec![1.0f32; columns];
+            factors[0] = 0.05;
+            t.broadcast_mul(&Tensor::new(factors, t.device()).unwrap())
+                .unwrap()
+        } else if name.ends_with(v) || name.ends_with(o) {
+            (t * 3.0).unwrap()
+        } else {
+            t
+        }
+    };
+
+    let text_out = out.join("text.gguf");
+    rewrite_gguf(text, &text_out, &|name, t| {
+        context(
+            name,
+            t,
+            "token_embd.weight",
+            "attn_v.weight",
+            "attn_output.weight",
+        )
+    });
+    let cpu = candle_core::Device::Cpu;
+    let mut file = std::fs::File::open(mmproj).unwrap();
+    let content = candle_core::quantized::gguf_file::Content::read(&mut file).unwrap();
+    let patch = content
+        .tensor(&mut file, "v.patch_embd.weight", &cpu)
+        .unwrap()
+        .dequantize(&cpu)
+        .unwrap();
+    let class = class_token(&patch);
+    let mmproj_out = out.join("mmproj.gguf");
+    rewrite_gguf(mmproj, &mmproj_out, &|name, t| match name {
+        "v.class_embd" => class.clone(),
+        "v.position_embd.weight" => same_rows(&t),
+        _ => t,
+    });
+
+    let hf_out = out.join("hf");
+    std::fs::create_dir(&hf_out).unwrap();
+    for entry in std::fs::read_dir(hf).unwrap() {
+        let entry = entry.unwrap();
+        if entry.file_name() != "model.safetensors" {
+            std::fs::copy(entry.path(), hf_out.join(entry.file_name())).unwrap();
+        }
+    }
+    let mut tensors = candle_core::safetensors::load(hf.join("model.safetensors"), &cpu).unwrap();
+    let vm = "vision_tower.vision_model.embeddings";
+    let patch = tensors[&format!("{vm}.patch_embedding.weight")].clone();
+    tensors.insert(format!("{vm}.class_embedding"), class_token(&patch));
+    let positions = format!("{vm}.position_embedding.weight");
+    tensors.insert(positions.clone(), same_rows(&tensors[&positions]));
+    let tensors = tensors
+        .into_iter()
+        .map(|(name, t)| {
+            let t = context(
+                &name,
+                t,
+                "language_model.model.embed_tokens.weight",
+                "self_attn.v_proj.weight",
+                "self_attn.o_proj.weight",
+            );
+            (name, t)
+        })
+        .collect();
+    candle_core::safetensors::save(&tensors, hf_out.join("model.safetensors")).unwrap();
+    (hf_out, text_out, mmproj_out)
+}
+
+#[test]
+fn with_the_class_token_order_made_irrelevant_image_logits_match_llama_cpp() {
+    let (hf, text, mmproj) = (
+        require_fixture!(HF),
+        require_fixture!(TEXT),
+        require_fixture!(MMPROJ),
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let (hf, text, mmproj) = bug_neutral_copies(&hf, &text, &mmproj, dir.path());
+    let candle = LlavaBuilder::new(&hf).build().unwrap();
+    let llama = LlamaCppBuilder::new(&text)
+        .with_mmproj(&mmproj)
+        .with_context_size(1024)
+        .with_threads(1)
+        .build()
+        .unwrap();
+    let uniform = |colour: [u8; 3]| {
+        Arc::new(Observation::new(image::RgbImage::from_pixel(32, 32, image::Rgb(colour))).unwrap())
+    };
+    let turn = |image: Arc<Observation>| {
+        vec![
+            Message::system("You are a robot that picks and places objects."),
+            prompts::task_turn(image, "Put the red block in the bowl."),
+        ]
+    };
+    let first = |model: &dyn Fn(&[Message]) -> Vec<f32>, image| model(&turn(image));
+    let on_candle = |m: &[Message]| candle.start(m).unwrap().logits().unwrap().to_vec();
+    let on_llama = |m: &[Message]| llama.start(m).unwrap().logits().unwrap().to_vec();
+
+    let x = first(&on_candle, uniform(UNIFORM));
+    let y = first(&on_llama, uniform(UNIFORM));
+    let diff = largest_difference(&x, &y);
+    // The same picture with its channels swapped: what a wrong channel order or normalisation would feed.
+    let swapped = first(&on_candle, uniform([UNIFORM[2], UNIFORM[1], UNIFORM[0]]));
+    let effect = largest_difference(&x, &swapped);
+    // Any other image: llama.cpp's class-token placement shows.
+    let generic = largest_difference(
+        &first(&on_candle, scene(32, 0)),
+        &first(&on_llama, scene(32, 0)),
+    );
+    eprintln!(
+        "first-step logits, candle vs llama.cpp: uniform image {diff} (largest |logit| {}); the image's effect \
+         (channels swapped) {effect}; a non-uniform image {generic}",
+        spread(&y)
+    );
+    assert!(effect > 0.5, "the image moves the logits (by {effect})");
+    assert!(
+        diff < 0.02 * effect,
+        "candle and llama.cpp differ by {diff} where the image moves the logits by {effect}"
+    );
+
+    // Then step by step with the image in the cache: both take llama.cpp's greedy token.
+    let messages = turn(uniform(UNIFORM));
+    let (mut a, mut b) = (
+        candle.start(&messages).unwrap(),
+        llama.start(&messages).unwrap(),
+    );
+    let mut worst = 0.0f32;
+    for step in 0..8 {
+        let (x, y) = (a.logits().unwrap().to_vec(), b.logits().unwrap().to_vec());
+        let d = largest_difference(&x, &y);
+        worst = worst.max(d);
+        assert!(d < 0.02 * effect, "step {step}: {d}");
+        let next = argmax(&y);
+        a.accept(next).unwrap();
+        b.accept(next).unwrap();
+    }
+    eprintln!("over 8 steps with the uniform image: at most {worst}");
+}
