@@ -10,7 +10,7 @@
 use std::sync::Arc;
 
 use ambres::agent::Agent;
-use ambres::http::HttpVlm;
+use ambres::http::HttpVlmBuilder;
 use ambres::model::Vlm;
 use ambres::scene::Observation;
 use ambres::vlm_roles::VlmRoles;
@@ -22,7 +22,9 @@ async fn main() -> anyhow::Result<()> {
     let task = args
         .next()
         .unwrap_or_else(|| "Put the block in the green bowl.".into());
-    let vlm: Arc<dyn Vlm> = Arc::new(HttpVlm::from_env()?);
+    // `connect` detects what was not configured (kind, model, log-probabilities) before the first
+    // request, so the capabilities the roles read are the server's own.
+    let vlm: Arc<dyn Vlm> = Arc::new(HttpVlmBuilder::from_env()?.connect().await?);
     println!("server model: {}", vlm.name());
 
     let observation = match image {

@@ -68,6 +68,40 @@ PY
   "$venv/bin/pip" install --quiet "${want[@]}"
 }
 
+# venv_generate [--fresh] WHAT DIR FILES PINS SCRIPT ARG...: the fixture set named by the array FILES under
+# DIR, each entry "NAME SHA256" (or just "NAME" for a file recomputed from the others, like a reference output,
+# that only has to exist). When every file is there with its digest, nothing happens. Otherwise the venv gets
+# the pinned packages of the array PINS, DIR is emptied first with --fresh (for a folder the set owns alone),
+# scripts/SCRIPT writes the set with the venv's Python, and every digest is then required (a mismatch or a
+# missing file stops the run).
+venv_generate() {
+  local fresh=0
+  if [ "$1" = --fresh ]; then fresh=1 && shift; fi
+  local what=$1 dir=$2
+  local -n files=$3 pins=$4
+  local script=$5
+  shift 5
+  local entry name sha ok=1
+  for entry in "${files[@]}"; do
+    read -r name sha <<<"$entry"
+    if [ -n "$sha" ]; then verify "$dir/$name" "$sha" || ok=0; else [ -f "$dir/$name" ] || ok=0; fi
+  done
+  [ "$ok" = 1 ] && return 0
+  [ ${#pins[@]} -eq 0 ] || venv_install "${pins[@]}"
+  log "generating $what in $dir"
+  if [ "$fresh" = 1 ]; then rm -rf "$dir"; fi
+  "$venv/bin/python" "$here/$script" "$@"
+  for entry in "${files[@]}"; do
+    read -r name sha <<<"$entry"
+    if [ -n "$sha" ]; then
+      require_sha "$dir/$name" "$sha"
+    elif [ ! -f "$dir/$name" ]; then
+      log "$script did not write $dir/$name"
+      exit 1
+    fi
+  done
+}
+
 fixtures_start=$SECONDS
 for part in "$here"/fixtures.d/*.sh; do
   part_start=$SECONDS

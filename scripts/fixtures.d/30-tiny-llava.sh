@@ -19,17 +19,6 @@ tiny_files=(
   "preprocess-input.png 6bcb16e693d00aeb388024afcb309bcf334e5af9337dd810017b8391b511110d"
   "preprocess-expected.safetensors a05dd776c5e00d84226cb37ca1ac36e61d00d0cd75a46af50fad783d5b621c6d"
 )
-tiny_ok=1
-for entry in "${tiny_files[@]}"; do
-  read -r name sha <<<"$entry"
-  verify "$tiny_dir/$name" "$sha" || tiny_ok=0
-done
-if [ "$tiny_ok" = 0 ]; then
-  venv_install gguf==0.19.0 numpy==2.4.6 pillow==13.0.0
-  log "generating the tiny random LLaVA pair in $tiny_dir"
-  "$venv/bin/python" "$here/make_tiny_llava.py" "$smollm2" "$tiny_dir"
-  for entry in "${tiny_files[@]}"; do
-    read -r name sha <<<"$entry"
-    require_sha "$tiny_dir/$name" "$sha"
-  done
-fi
+tiny_pins=(gguf==0.19.0 numpy==2.4.6 pillow==13.0.0)
+venv_generate "the tiny random LLaVA pair" "$tiny_dir" tiny_files tiny_pins \
+  make_tiny_llava.py "$smollm2" "$tiny_dir"

@@ -9,17 +9,6 @@ lora_files=(
   "tiny-lora-wrong-arch.gguf fee716864ce4ce20fc6419bb1c5a66eae0979ab371ee5b78f645e6d09002cec7"
   "tiny-lora-wrong-shape.gguf b8f82e33ecafc9acc8ba3ccd4a70440f4cf53b6b0103b06f3087e3665766f27d"
 )
-lora_ok=1
-for entry in "${lora_files[@]}"; do
-  read -r name sha <<<"$entry"
-  verify "$lora_dir/$name" "$sha" || lora_ok=0
-done
-if [ "$lora_ok" = 0 ]; then
-  venv_install gguf==0.19.0 numpy==2.4.6
-  log "generating the tiny LoRA adapters in $lora_dir"
-  "$venv/bin/python" "$here/make_tiny_lora.py" "$tiny_dir/tiny-llava-text.gguf" "$lora_dir"
-  for entry in "${lora_files[@]}"; do
-    read -r name sha <<<"$entry"
-    require_sha "$lora_dir/$name" "$sha"
-  done
-fi
+lora_pins=(gguf==0.19.0 numpy==2.4.6)
+venv_generate "the tiny LoRA adapters" "$lora_dir" lora_files lora_pins \
+  make_tiny_lora.py "$tiny_dir/tiny-llava-text.gguf" "$lora_dir"

@@ -10,19 +10,8 @@ sam2_files=(
   "bad-missing-input.onnx 027da3ae89e21ea01d9517731086bf3d175f94cb013a421afbf292dcd6e50712"
   "bad-wrong-shape.onnx 2e33bfd059c32dafc7cf2d794b32816802a5d674b3997dc1ec081e34b12a2462"
   "bad-embed-size.onnx 4042adec25c9ae88951b2be0ba9dc370818197be30a6f0a4f8e007edf84e73df"
+  "reference.json"
 )
-sam2_ok=1
-[ -f "$sam2_dir/reference.json" ] || sam2_ok=0
-for entry in "${sam2_files[@]}"; do
-  read -r name sha <<<"$entry"
-  verify "$sam2_dir/$name" "$sha" || sam2_ok=0
-done
-if [ "$sam2_ok" = 0 ]; then
-  log "generating the tiny SAM2 graphs and their reference outputs in $sam2_dir"
-  rm -rf "$sam2_dir"
-  "$venv/bin/python" "$here/make_tiny_sam2.py" "$sam2_dir"
-  for entry in "${sam2_files[@]}"; do
-    read -r name sha <<<"$entry"
-    require_sha "$sam2_dir/$name" "$sha"
-  done
-fi
+sam2_pins=()
+venv_generate --fresh "the tiny SAM2 graphs and their reference outputs" "$sam2_dir" sam2_files sam2_pins \
+  make_tiny_sam2.py "$sam2_dir"

@@ -13,22 +13,8 @@ vlm_files=(
   "bad/past-rank.onnx 4e0eaa9b8bb235ad63093b3e057ca657169c4b2559f80a58bee40f92bf2e02da"
   "image.png 6654383997a2cdc2531388b5814b8ba84845b8623895c720d72fa08b0faeba66"
   "tokenizer.json 2875d4209a3dbf14abeadee022faeccc567bb2bdb129646594fcb7cbb48df3ba"
+  reference.json config.json tokenizer_config.json preprocessor_config.json
 )
-vlm_ok=1
-for name in reference.json config.json tokenizer_config.json preprocessor_config.json; do
-  [ -f "$vlm_dir/$name" ] || vlm_ok=0
-done
-for entry in "${vlm_files[@]}"; do
-  read -r name sha <<<"$entry"
-  verify "$vlm_dir/$name" "$sha" || vlm_ok=0
-done
-if [ "$vlm_ok" = 0 ]; then
-  venv_install tokenizers==0.23.2
-  log "generating the tiny ONNX VLM and its reference tokens in $vlm_dir"
-  rm -rf "$vlm_dir"
-  "$venv/bin/python" "$here/make_tiny_onnx_vlm.py" "$vlm_dir" "$AMBRES_FIXTURES/tokenizers/mistral/tokenizer.json"
-  for entry in "${vlm_files[@]}"; do
-    read -r name sha <<<"$entry"
-    require_sha "$vlm_dir/$name" "$sha"
-  done
-fi
+vlm_pins=(tokenizers==0.23.2)
+venv_generate --fresh "the tiny ONNX VLM and its reference tokens" "$vlm_dir" vlm_files vlm_pins \
+  make_tiny_onnx_vlm.py "$vlm_dir" "$AMBRES_FIXTURES/tokenizers/mistral/tokenizer.json"

@@ -214,7 +214,9 @@ mod http {
     use super::{BackendArgs, CliError};
 
     /// An OpenAI-compatible server: the `AMBRES_HTTP_*` settings, overridden by the options. The client's
-    /// own request limit is raised so that the caller's concurrency (`eval --concurrency`) governs.
+    /// own request limit is raised so that the caller's concurrency (`eval --concurrency`) governs. What
+    /// was not configured (kind, model, log-probabilities) is detected now, so the roles see the server's
+    /// real capabilities (KnowNo's log-probabilities, the point regex on vLLM) from the start.
     pub fn build(args: &BackendArgs) -> Result<Arc<dyn Vlm>, CliError> {
         let mut builder = HttpVlmBuilder::from_env()
             .map_err(CliError::refused)?
@@ -241,7 +243,8 @@ mod http {
             builder = builder
                 .with_server_kind(ServerKind::parse_setting(kind).map_err(CliError::refused)?);
         }
-        Ok(Arc::new(builder.build().map_err(CliError::refused)?))
+        let vlm = super::super::runtime()?.block_on(builder.connect())?;
+        Ok(Arc::new(vlm))
     }
 }
 

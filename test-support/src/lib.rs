@@ -1,6 +1,6 @@
 //! Test helpers for ambres backends, in this workspace and outside it: fixture lookup, golden files
-//! ([`assert_golden`]), and the [`conformance`] kit, one test per property of the model-layer contract,
-//! that every backend runs.
+//! ([`assert_golden`]), the [`conformance`] kit, one test per property of the model-layer contract,
+//! that every backend runs, and the [`tabletop`] dialogue requests the real-model tests and benches share.
 //!
 //! Fixtures (real tokenizers, GGUF models, a llama-server binary) are downloaded by `scripts/fixtures.sh`
 //! into `$AMBRES_FIXTURES` (default `~/.cache/ambres/fixtures`), never committed. A test asks for one with
@@ -9,6 +9,7 @@
 #![deny(missing_docs)]
 
 pub mod conformance;
+pub mod tabletop;
 
 use std::path::{Path, PathBuf};
 

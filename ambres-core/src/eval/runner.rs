@@ -494,6 +494,25 @@ mod tests {
     use crate::dataset::{Dataset, GeneratorConfig, TabletopConfig, generate_dataset};
     use crate::outputs::AmbiguityVerdict;
 
+    /// The key of an observation in the truth fixtures' maps: the `Arc`'s pointer, not
+    /// `Observation::id()`, because two scenes may hold the same pixels (the generator does not reject a
+    /// repeated layout and a loaded dataset may list one image twice) and the runner hands each dialogue
+    /// its scene's own `Arc`.
+    fn observation_key(observation: &Arc<Observation>) -> usize {
+        Arc::as_ptr(observation) as usize
+    }
+
+    /// `value` of every scene, by [`observation_key`] of its observation.
+    fn by_observation<T>(
+        scenes: &EvalScenes,
+        value: impl Fn(&EvalScene) -> T,
+    ) -> HashMap<usize, T> {
+        scenes
+            .values()
+            .map(|s| (observation_key(&s.observation), value(s)))
+            .collect()
+    }
+
     /// Roles that answer from the ground truth (looked up by task and image), optionally wrong.
     #[derive(Debug)]
     struct TruthRoles {
@@ -514,20 +533,12 @@ mod tests {
             }
             Arc::new(TruthRoles {
                 samples,
-                images: scenes
-                    .values()
-                    .map(|s| {
-                        (
-                            Arc::as_ptr(&s.observation) as usize,
-                            s.annotation.clone().unwrap(),
-                        )
-                    })
-                    .collect(),
+                images: by_observation(scenes, |s| s.annotation.clone().unwrap()),
                 always_clear,
             })
         }
         fn samples(&self, d: &Dialogue) -> &[Sample] {
-            let id = &self.images[&(Arc::as_ptr(d.observation()) as usize)].id;
+            let id = &self.images[&observation_key(d.observation())].id;
             &self.samples[&format!("{id}|{}", d.task())]
         }
         fn sample(&self, d: &Dialogue) -> &Sample {
@@ -573,7 +584,7 @@ mod tests {
             o: &Arc<Observation>,
             object: &str,
         ) -> Result<crate::pointing::Location> {
-            let ann = &self.images[&(Arc::as_ptr(o) as usize)];
+            let ann = &self.images[&observation_key(o)];
             Ok(crate::pointing::Location::from_points(
                 ann.object(object).map(|o| o.center).into_iter().collect(),
             ))
@@ -590,15 +601,7 @@ mod tests {
     impl TruthSegmenter {
         fn new(scenes: &EvalScenes, spoiled: bool) -> Arc<Self> {
             Arc::new(TruthSegmenter {
-                masks: scenes
-                    .values()
-                    .map(|s| {
-                        (
-                            Arc::as_ptr(&s.observation) as usize,
-                            s.instance_masks.clone().unwrap(),
-                        )
-                    })
-                    .collect(),
+                masks: by_observation(scenes, |s| s.instance_masks.clone().unwrap()),
                 spoiled,
             })
         }
@@ -615,7 +618,7 @@ mod tests {
             o: &Arc<Observation>,
             prompt: &SegmentPrompt,
         ) -> Result<Vec<crate::segment::ScoredMask>> {
-            let masks = &self.masks[&(Arc::as_ptr(o) as usize)];
+            let masks = &self.masks[&observation_key(o)];
             let Some(id) = prompt.foreground().find_map(|p| masks.id_at(p)) else {
                 return Ok(Vec::new());
             };

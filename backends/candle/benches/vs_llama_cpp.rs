@@ -32,8 +32,7 @@ use ambres_core::Error;
 use ambres_core::model::{
     ChatReply, ChatRequest, LocalVlm, Message, TokenModel, TokenSession, Vlm,
 };
-use ambres_core::outputs::{AmbiguityVerdict, SchemaOutput, TaskObjects};
-use ambres_core::prompts;
+use ambres_core::outputs::{AmbiguityVerdict, SchemaOutput};
 use ambres_llama_cpp::LlamaCppBuilder;
 
 /// llama.cpp's built-in ChatML rendering, so both backends see the same prompt.
@@ -124,40 +123,6 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// The 50 tasks of the llama.cpp backend's SmolLM2 test: (scene, task).
-fn tasks() -> Vec<(String, String)> {
-    let objects = [
-        ("red block", "blue block", "green bowl"),
-        ("yellow cube", "yellow bowl", "red bowl"),
-        ("purple block", "pink block", "gray bowl"),
-        ("cyan bowl", "orange block", "brown block"),
-        ("green block", "green bowl", "blue bowl"),
-    ];
-    let templates = [
-        "Put the {a} in the {c}.",
-        "Pick up the {b}.",
-        "Stack the {a} on the {b}.",
-        "Move the block into the {c}.",
-        "Put the {b} near the bowl.",
-        "Bring me the {a}.",
-        "Place the block next to the {c}.",
-        "Grasp the {b}.",
-        "Put some blocks in the {c}.",
-        "Put the {a} on the left of the {b}.",
-    ];
-    let mut tasks = Vec::new();
-    for (a, b, c) in objects {
-        for template in templates {
-            let task = template
-                .replace("{a}", a)
-                .replace("{b}", b)
-                .replace("{c}", c);
-            tasks.push((format!("{a}, {b}, {c}"), task));
-        }
-    }
-    tasks
-}
-
 fn main() {
     let args = parse_args();
     let (rss0, _) = memory_mib();
@@ -231,15 +196,12 @@ fn parity<A: TokenModel, B: TokenModel>(
     let (a, b) = (Arc::new(a), Arc::new(b));
     let (av, bv) = (LocalVlm::new(Arc::clone(&a)), LocalVlm::new(Arc::clone(&b)));
     let (mut same, mut same1, mut top10_same, mut top1_same, mut worst) = (0, 0, 0, 0, 0.0f32);
-    let mut all = tasks();
+    let mut all = ambres_test_support::tabletop::tasks();
     all.truncate(count);
     let started = Instant::now();
     println!("parity: {a_name} against {b_name}");
     for (i, (scene, task)) in all.iter().enumerate() {
-        let mut messages = vec![Message::user(format!(
-            "Objects on the table: {scene}.\n{}",
-            prompts::task_text(task)
-        ))];
+        let messages = vec![ambres_test_support::tabletop::first_message(scene, task)];
         {
             let x = a.start(&messages).unwrap().logits().unwrap().to_vec();
             let y = b.start(&messages).unwrap().logits().unwrap().to_vec();
@@ -261,16 +223,10 @@ fn parity<A: TokenModel, B: TokenModel>(
                 .fold(0.0f32, f32::max);
             worst = worst.max(diff);
         }
-        let ground = ChatRequest::new(messages.clone())
-            .with_constraint(TaskObjects::constraint())
-            .with_max_tokens(48);
+        let ground = ambres_test_support::tabletop::turn1(messages.clone());
         let (_, a1) = generated(av.generate(&ground));
         let (_, b1) = generated(bv.generate(&ground));
-        messages.push(Message::assistant(a1.clone()));
-        messages.push(prompts::ambiguity_turn());
-        let verdict = ChatRequest::new(messages)
-            .with_constraint(AmbiguityVerdict::constraint())
-            .with_max_tokens(192);
+        let verdict = ambres_test_support::tabletop::turn2(messages, &a1);
         let (_, a2) = generated(av.generate(&verdict));
         let (_, b2) = generated(bv.generate(&verdict));
         let ok = a1 == b1 && a2 == b2;

@@ -4,11 +4,12 @@ use std::fmt;
 use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
+use ambres_core::decoding::Constraint;
 use ambres_core::model::{Capabilities, ChatReply, ChatRequest, Content, FinishReason, Vlm};
 use ambres_core::{Error, Result};
 use async_trait::async_trait;
 use bytes::Bytes;
-use reqwest::header::{AUTHORIZATION, CONTENT_TYPE, HeaderValue, RETRY_AFTER};
+use reqwest::header::{AUTHORIZATION, CONNECTION, CONTENT_TYPE, HeaderValue, RETRY_AFTER};
 use serde_json::Value;
 use tokio::sync::{OnceCell, Semaphore};
 
@@ -25,6 +26,8 @@ use crate::wire::{self, ImageTable, WireFinish};
 struct Resolved {
     kind: ServerKind,
     model: String,
+    /// Whether it gives top log-probabilities (the setting, else what the kind or its version says).
+    logprobs: bool,
 }
 
 /// A [`Vlm`] served over HTTP by an OpenAI-compatible server: vLLM (e.g. Molmo), llama.cpp's
@@ -35,6 +38,10 @@ struct Resolved {
 /// raw text). Requests are limited to `max_concurrent` in flight, retried per the
 /// [`RetryPolicy`](crate::RetryPolicy), and cancelled when their future is dropped (the connection is closed, the slot
 /// freed). Cheap to share: hold it in an `Arc`.
+///
+/// Its [`Capabilities`] are fixed when it is built ([`HttpVlmBuilder::build`] from the settings,
+/// [`HttpVlmBuilder::connect`] after detection), so what they lack is refused with `Error::Unsupported`
+/// before any request, and they never change.
 pub struct HttpVlm {
     http: reqwest::Client,
     endpoints: Endpoints,
@@ -42,6 +49,12 @@ pub struct HttpVlm {
     key: Option<ApiKey>,
     model: Option<String>,
     kind: Option<ServerKind>,
+    logprobs: Option<bool>,
+    /// Fixed at construction: [`HttpVlm::capabilities`] returns it unchanged for the client's life.
+    capabilities: Capabilities,
+    /// The kind `capabilities` were fixed with: configured, or detected by [`HttpVlmBuilder::connect`]
+    /// (a later detection on a client built without a kind does not change them).
+    known_kind: Option<ServerKind>,
     resolved: OnceCell<Resolved>,
     limit: Semaphore,
     backoff: Backoff,
@@ -61,6 +74,7 @@ impl fmt::Debug for HttpVlm {
             .field("base_url", &self.endpoints.api)
             .field("model", &self.model)
             .field("server_kind", &self.kind)
+            .field("capabilities", &self.capabilities)
             .field("api_key", &self.key.as_ref().map(|_| "<redacted>"))
             .field("max_concurrent", &self.limit.available_permits())
             .finish_non_exhaustive()
@@ -141,8 +155,16 @@ impl HttpVlm {
             let _ = resolved.set(Resolved {
                 kind,
                 model: model.clone(),
+                logprobs: b.logprobs.unwrap_or(kind.gives_logprobs()),
             });
         }
+        // Without a kind nothing is known yet: only what every kind has (and what was said outright).
+        let capabilities = capabilities_of(
+            b.image_input,
+            b.server_kind.is_some_and(ServerKind::enforces_regex),
+            b.logprobs
+                .unwrap_or(b.server_kind.is_some_and(ServerKind::gives_logprobs)),
+        );
         Ok(HttpVlm {
             http,
             endpoints,
@@ -150,6 +172,9 @@ impl HttpVlm {
             key: b.api_key,
             model: b.model,
             kind: b.server_kind,
+            logprobs: b.logprobs,
+            capabilities,
+            known_kind: b.server_kind,
             resolved,
             limit: Semaphore::new(b.max_concurrent),
             backoff: Backoff::new(b.retry, b.jitter_seed),
@@ -164,7 +189,22 @@ impl HttpVlm {
         })
     }
 
+    /// Builds with [`HttpVlmBuilder::connect`]: detects, then fixes the capabilities to what was found.
+    pub(crate) async fn connect(b: HttpVlmBuilder) -> Result<HttpVlm> {
+        let mut vlm = HttpVlm::from_builder(b)?;
+        let resolved = vlm.resolve().await?.clone();
+        vlm.capabilities = capabilities_of(
+            vlm.image_input,
+            resolved.kind.enforces_regex(),
+            resolved.logprobs,
+        );
+        vlm.known_kind = Some(resolved.kind);
+        Ok(vlm)
+    }
+
     /// The server kind in use, detecting it now when it was not set (see [`crate::server`] for the probes).
+    /// On a client built without a kind by [`HttpVlmBuilder::build`] this chooses the request form only:
+    /// the capabilities stay as they were built ([`HttpVlmBuilder::connect`] detects before fixing them).
     pub async fn detect(&self) -> Result<ServerKind> {
         Ok(self.resolve().await?.kind)
     }
@@ -177,12 +217,17 @@ impl HttpVlm {
     async fn resolve(&self) -> Result<&Resolved> {
         self.resolved
             .get_or_try_init(|| async {
-                let (kind, listed) = match self.kind {
-                    Some(kind) => (kind, None),
+                let (kind, listed, detected_logprobs) = match self.kind {
+                    Some(kind) => (kind, None, kind.gives_logprobs()),
                     None => {
-                        let (kind, list) = self.probe_kind().await?;
-                        tracing::info!(server = %self.endpoints.target, kind = %kind, "detected server kind");
-                        (kind, list)
+                        let detected = self.probe_kind().await?;
+                        tracing::info!(
+                            server = %self.endpoints.target,
+                            kind = %detected.kind,
+                            logprobs = detected.logprobs,
+                            "detected server kind"
+                        );
+                        (detected.kind, detected.models, detected.logprobs)
                     }
                 };
                 let model = match (&self.model, listed) {
@@ -196,42 +241,66 @@ impl HttpVlm {
                         first_model(list)?
                     }
                 };
-                Ok(Resolved { kind, model })
+                Ok(Resolved {
+                    kind,
+                    model,
+                    logprobs: self.logprobs.unwrap_or(detected_logprobs),
+                })
             })
             .await
     }
 
-    async fn probe_kind(&self) -> Result<(ServerKind, Option<ModelList>)> {
+    async fn probe_kind(&self) -> Result<Detected> {
         let list = self
             .probe(&self.endpoints.models())
             .await?
             .map(|json| ModelList::from_json(&json));
         let owner = list.as_ref().and_then(ModelList::owner_kind);
-        let kind = match owner {
+        let (kind, logprobs) = match owner {
             Some(OwnerKind::Vllm) => {
-                server::vllm_kind(self.probe(&self.endpoints.vllm_version()).await?.as_ref())
+                let kind =
+                    server::vllm_kind(self.probe(&self.endpoints.vllm_version()).await?.as_ref());
+                (kind, kind.gives_logprobs())
             }
-            Some(OwnerKind::LlamaServer) => ServerKind::LlamaServer,
+            Some(OwnerKind::LlamaServer) => (
+                ServerKind::LlamaServer,
+                ServerKind::LlamaServer.gives_logprobs(),
+            ),
             None => {
-                if server::is_ollama_version(
-                    self.probe(&self.endpoints.ollama_version()).await?.as_ref(),
-                ) {
-                    ServerKind::Ollama
+                let ollama = self.probe(&self.endpoints.ollama_version()).await?;
+                if server::is_ollama_version(ollama.as_ref()) {
+                    (
+                        ServerKind::Ollama,
+                        server::ollama_gives_logprobs(ollama.as_ref()),
+                    )
                 } else if server::is_llama_props(
                     self.probe(&self.endpoints.llama_props()).await?.as_ref(),
                 ) {
-                    ServerKind::LlamaServer
+                    (
+                        ServerKind::LlamaServer,
+                        ServerKind::LlamaServer.gives_logprobs(),
+                    )
                 } else {
-                    ServerKind::OpenAi
+                    (ServerKind::OpenAi, ServerKind::OpenAi.gives_logprobs())
                 }
             }
         };
-        Ok((kind, list))
+        Ok(Detected {
+            kind,
+            logprobs,
+            models: list,
+        })
     }
 
     /// One detection `GET`: the JSON body on 2xx, `None` when not decisive, an error when nothing would work.
     async fn probe(&self, url: &str) -> Result<Option<Value>> {
-        let mut request = self.http.get(url).timeout(self.probe_timeout);
+        // Closed after the answer: `HttpVlmBuilder::connect` may probe on a runtime that ends before
+        // the client's requests run, and no pooled connection should outlive it.
+        let mut request = self
+            .http
+            .get(url)
+            .timeout(self.probe_timeout)
+            .header(CONNECTION, "close");
         if let Some(auth) = &self.auth {
             request = request.header(AUTHORIZATION, auth.clone());
         }
@@ -265,6 +334,42 @@ impl HttpVlm {
             .await
             .ok()
             .and_then(|body| serde_json::from_slice(&body).ok()))
+    }
+
+    /// `Error::Unsupported` for what the fixed capabilities lack, saying why for this client: images off,
+    /// log-probabilities or regexes not given by the kind, or not known because no kind was set.
+    fn refuse_unserved(&self, request: &ChatRequest) -> Result<()> {
+        let caps = self.capabilities;
+        let unknown = "this client was built without a server kind, so it could not know before the \
+                       first request; set with_server_kind (AMBRES_HTTP_SERVER_KIND) or build it with \
+                       HttpVlmBuilder::connect, which detects first";
+        if request.has_images() && !caps.images() {
+            return Err(Error::unsupported(
+                "images: this server's model is configured as text-only (with_image_input(false))",
+            ));
+        }
+        if request.top_logprobs().is_some() && !caps.logprobs() {
+            let why = match (self.logprobs, self.known_kind) {
+                (Some(false), _) => "configured with with_logprobs(Some(false))".to_string(),
+                (_, Some(kind)) => format!("this {kind} server does not give them"),
+                (_, None) => unknown.to_string(),
+            };
+            return Err(Error::unsupported(format!(
+                "log-probabilities from {}: {why}",
+                self.endpoints.target
+            )));
+        }
+        if matches!(request.constraint(), Some(Constraint::Regex(_))) && !caps.regex() {
+            let why = match self.known_kind {
+                Some(kind) => format!("a {kind} server does not enforce them (only vLLM does)"),
+                None => unknown.to_string(),
+            };
+            return Err(Error::unsupported(format!(
+                "regex constraints on {}: {why}",
+                self.endpoints.target
+            )));
+        }
+        Ok(())
     }
 
     fn secret(&self) -> Option<&str> {
@@ -403,6 +508,25 @@ impl HttpVlm {
     }
 }
 
+/// What the probes found.
+struct Detected {
+    kind: ServerKind,
+    logprobs: bool,
+    /// The `/v1/models` listing, when it answered.
+    models: Option<ModelList>,
+}
+
+/// An HTTP client's capabilities: JSON Schemas always (every kind enforces them), never deterministic
+/// (a server's seeded sampling is not guaranteed to repeat across batches).
+fn capabilities_of(images: bool, regex: bool, logprobs: bool) -> Capabilities {
+    Capabilities::default()
+        .with_images(images)
+        .with_logprobs(logprobs)
+        .with_json_schema(true)
+        .with_regex(regex)
+        .with_deterministic(false)
+}
+
 fn first_model(list: ModelList) -> Result<String> {
     list.ids.into_iter().next().ok_or_else(|| {
         Error::config(
@@ -421,33 +545,24 @@ impl Vlm for HttpVlm {
         }
     }
 
-    /// Log-probabilities and JSON Schemas always, images unless configured off; regexes only on vLLM (a kind still to be detected
-    /// counts as not enforcing them until [`HttpVlm::detect`] has run).
+    /// Fixed when the client was built: JSON Schemas always, images unless configured off, regexes on
+    /// vLLM, log-probabilities where the kind (or the setting) gives them; a client built without a kind
+    /// by [`HttpVlmBuilder::build`] claims neither regexes nor log-probabilities (see [`crate::server`]).
     fn capabilities(&self) -> Capabilities {
-        let kind = self.resolved.get().map(|r| r.kind).or(self.kind);
-        Capabilities::default()
-            .with_images(self.image_input)
-            .with_logprobs(true)
-            .with_json_schema(true)
-            .with_regex(kind.is_some_and(ServerKind::enforces_regex))
-            .with_deterministic(false)
+        self.capabilities
     }
 
     async fn chat(&self, request: ChatRequest) -> Result<ChatReply> {
         request.validate()?;
-        if !self.image_input && request.has_images() {
-            return Err(Error::unsupported(
-                "images: this server's model is configured as text-only (with_image_input(false))",
-            ));
-        }
+        // What the capabilities lack is refused here, before detection and before anything is sent.
+        self.refuse_unserved(&request)?;
+        self.capabilities.check(&request, &self.name())?;
         let checker = match request.constraint() {
             Some(constraint) => Some(self.checkers.get(constraint)?),
             None => None,
         };
-        // Detection (a few GETs when the kind is not configured) settles whether regexes are enforced;
-        // nothing is sent to the model before the capabilities are checked.
+        // Detection (a few GETs when the kind is not configured) only picks the request form here.
         let resolved = self.resolve().await?;
-        self.capabilities().check(&request, &self.name())?;
         let images = self.encode_images(&request).await?;
         let (url, body) = match resolved.kind {
             ServerKind::Ollama => (
@@ -492,10 +607,15 @@ impl Vlm for HttpVlm {
         match parsed.logprobs {
             Some(steps) => reply = reply.with_logprobs(steps),
             None if request.top_logprobs().is_some() => {
-                return Err(Error::unsupported(format!(
-                    "log-probabilities from this {} server (it sent none)",
-                    resolved.kind
-                )));
+                return Err(Failure::new(
+                    FailureKind::MissingLogprobs,
+                    format!(
+                        "the {} server at {} sent no log-probabilities though they were asked for; \
+                         if it cannot give them, build the client with with_logprobs(Some(false))",
+                        resolved.kind, self.endpoints.target
+                    ),
+                )
+                .into_error(attempts));
             }
             None => {}
         }

@@ -52,6 +52,7 @@ pub struct HttpVlmBuilder {
     pub(crate) api_key: Option<ApiKey>,
     pub(crate) model: Option<String>,
     pub(crate) server_kind: Option<ServerKind>,
+    pub(crate) logprobs: Option<bool>,
     pub(crate) connect_timeout: Duration,
     pub(crate) timeout: Duration,
     pub(crate) probe_timeout: Duration,
@@ -70,6 +71,7 @@ impl Default for HttpVlmBuilder {
             api_key: None,
             model: None,
             server_kind: None,
+            logprobs: None,
             connect_timeout: Duration::from_secs(10),
             timeout: Duration::from_secs(120),
             probe_timeout: Duration::from_secs(5),
@@ -142,6 +144,15 @@ impl HttpVlmBuilder {
         self
     }
 
+    /// Whether the server gives top log-probabilities: `Some` says so, whatever the kind; `None` (the
+    /// default) lets the configured or detected kind decide (see [`crate::server`]). Capabilities follow
+    /// from it before any request, so a request for log-probabilities the server cannot give is
+    /// `Error::Unsupported` before anything is sent.
+    pub fn with_logprobs(mut self, gives: Option<bool>) -> Self {
+        self.logprobs = gives;
+        self
+    }
+
     /// Limit on establishing a connection (default 10 s).
     pub fn with_connect_timeout(mut self, timeout: Duration) -> Self {
         self.connect_timeout = timeout;
@@ -199,8 +210,26 @@ impl HttpVlmBuilder {
     }
 
     /// Checks the settings and builds the client. Nothing is sent until the first request.
+    ///
+    /// Capabilities come from the settings alone and never change: without a server kind, the first
+    /// request detects the kind for the request form, but the client claims neither regexes nor
+    /// log-probabilities (unless [`HttpVlmBuilder::with_logprobs`] says so), because it could not know
+    /// them when asked. Use [`HttpVlmBuilder::connect`] to detect first.
     pub fn build(self) -> Result<crate::HttpVlm> {
         crate::HttpVlm::from_builder(self)
+    }
+
+    /// Checks the settings, builds the client and detects now what was not configured (the kind, the
+    /// model, whether log-probabilities are given; [`crate::server`] lists the probes), so its
+    /// capabilities say what this server can do from the start and never change. With the kind and the
+    /// model configured, nothing is sent.
+    ///
+    /// Errors: the settings' `Error::Config`; a refused connection, a DNS failure or 401/403 while probing
+    /// is `Error::Remote` (see [`crate::failure_kind`]); no model configured and none listed is
+    /// `Error::Config`. Probes that are merely not decisive (404, a timeout) fall back to
+    /// [`ServerKind::OpenAi`].
+    pub async fn connect(self) -> Result<crate::HttpVlm> {
+        crate::HttpVlm::connect(self).await
     }
 
     /// The checks of [`HttpVlmBuilder::build`] on everything but the URL.

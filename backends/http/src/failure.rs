@@ -31,6 +31,9 @@ pub enum FailureKind {
     /// The server stopped the reply for a reason other than the end or the token limit (e.g.
     /// `content_filter`).
     Refused,
+    /// Log-probabilities were asked for from a server said (or detected) to give them, and the reply has
+    /// none. Not retried; build the client with `with_logprobs(Some(false))` if the server cannot give them.
+    MissingLogprobs,
     /// Any other transport failure.
     Transport,
 }
@@ -47,6 +50,7 @@ impl FailureKind {
             | FailureKind::InvalidBody
             | FailureKind::NoChoices
             | FailureKind::Refused
+            | FailureKind::MissingLogprobs
             | FailureKind::Transport => false,
         }
     }
@@ -61,6 +65,7 @@ impl FailureKind {
             FailureKind::InvalidBody => "invalid body",
             FailureKind::NoChoices => "no choices",
             FailureKind::Refused => "reply refused",
+            FailureKind::MissingLogprobs => "no log-probabilities",
             FailureKind::Transport => "transport failure",
         }
     }

@@ -8,11 +8,12 @@
 //! use std::sync::Arc;
 //! use ambres_core::model::{ChatRequest, Message, Vlm};
 //! use ambres_core::decoding::Constraint;
-//! use ambres_http::HttpVlm;
+//! use ambres_http::HttpVlmBuilder;
 //!
 //! # async fn run() -> ambres_core::Result<()> {
 //! // AMBRES_HTTP_BASE_URL=http://gpu-box:8000/v1, AMBRES_HTTP_MODEL=allenai/Molmo-7B-D-0924
-//! let vlm: Arc<dyn Vlm> = Arc::new(HttpVlm::from_env()?);
+//! // `connect` detects the server first, so the capabilities are its own from the start.
+//! let vlm: Arc<dyn Vlm> = Arc::new(HttpVlmBuilder::from_env()?.connect().await?);
 //! let schema = serde_json::json!({"type": "object", "properties": {"task_objects": {"type": "array",
 //!     "items": {"type": "string"}}}, "required": ["task_objects"]});
 //! let reply = vlm
@@ -23,8 +24,10 @@
 //! # Ok(()) }
 //! ```
 //!
-//! What a request does, in order: checks the constraint compiles (an invalid schema fails before anything is
-//! sent), detects the server kind once when not configured ([`server`] documents the probes), encodes the
+//! What a request does, in order: refuses what the capabilities lack (fixed when the client is built; see
+//! [`HttpVlmBuilder::build`] and [`HttpVlmBuilder::connect`]) with `Error::Unsupported`, checks the
+//! constraint compiles (an invalid schema fails before anything is sent), detects the server kind once
+//! when neither configured nor detected by `connect` ([`server`] documents the probes), encodes the
 //! images once per observation (PNG or JPEG, optionally downscaled), sends the server's form of constrained
 //! output, retries 408/429/5xx and dropped connections with jittered backoff ([`RetryPolicy`]), maps
 //! `finish_reason: length` on an incomplete constrained reply to `Error::Truncated` (unconstrained, it is

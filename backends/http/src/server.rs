@@ -17,6 +17,24 @@
 //! `{root}` is the base URL without its trailing `/v1`. A probe that answers 404, times out or returns
 //! something else is simply not decisive; a refused connection, a DNS failure, or 401/403 ends detection
 //! with that error (nothing else would work either). The result is cached for the client's life.
+//!
+//! # Log-probabilities
+//!
+//! Whether the server gives top log-probabilities (`logprobs` / `top_logprobs`, which KnowNo needs) is
+//! settled before any request, so a request for them that the server cannot serve is `Error::Unsupported`
+//! before anything is sent, and [`crate::HttpVlm`]'s capabilities never change:
+//!
+//! - [`crate::HttpVlmBuilder::with_logprobs`] says so explicitly, whatever the kind;
+//! - otherwise a configured or detected kind decides ([`ServerKind::gives_logprobs`]): every kind gives
+//!   them (llama-server builds since December 2024, whose `/props` build number cannot tell, because a
+//!   build from a source archive reports `b1`), except Ollama, where detection reads `/api/version`: 0.12.11
+//!   and later give them; an older or unparsable version (source builds say `0.0.0`) does not;
+//! - a client built without a kind by [`crate::HttpVlmBuilder::build`] has not detected anything when its
+//!   capabilities are asked for, so it claims no log-probabilities (and no regexes) for its whole life;
+//!   [`crate::HttpVlmBuilder::connect`] detects first and claims what the server has.
+//!
+//! A server that was said (or detected) to give them and then sends none is `Error::Remote` with
+//! [`crate::FailureKind::MissingLogprobs`].
 
 use std::fmt;
 use std::str::FromStr;
@@ -67,6 +85,19 @@ impl ServerKind {
     /// refused with `Error::Unsupported`).
     pub fn enforces_regex(self) -> bool {
         matches!(self, ServerKind::Vllm | ServerKind::VllmLegacy)
+    }
+
+    /// Whether this kind of server gives top log-probabilities when nothing else is known: true for every
+    /// kind (llama-server since its December 2024 builds, Ollama since 0.12.11; see the [module
+    /// documentation](self) for how detection refines Ollama's answer).
+    pub fn gives_logprobs(self) -> bool {
+        match self {
+            ServerKind::OpenAi
+            | ServerKind::Vllm
+            | ServerKind::VllmLegacy
+            | ServerKind::LlamaServer
+            | ServerKind::Ollama => true,
+        }
     }
 
     /// Parses a setting that may also be `auto` (→ `None`: detect).
@@ -179,6 +210,29 @@ pub(crate) fn is_ollama_version(reply: Option<&Value>) -> bool {
         .is_some_and(Value::is_string)
 }
 
+/// The first Ollama release whose `/api/chat` returns log-probabilities.
+pub(crate) const OLLAMA_LOGPROBS_SINCE: (u32, u32, u32) = (0, 12, 11);
+
+/// Whether the Ollama of this `/api/version` reply gives log-probabilities: 0.12.11 or later. A version
+/// that does not parse as `major.minor.patch` (source builds report `0.0.0`, which parses and is older)
+/// counts as older: [`crate::HttpVlmBuilder::with_logprobs`] overrides it.
+pub(crate) fn ollama_gives_logprobs(reply: Option<&Value>) -> bool {
+    let text = reply
+        .and_then(|v| v.get("version"))
+        .and_then(Value::as_str)
+        .unwrap_or("");
+    let mut parts = text
+        .trim_start_matches('v')
+        .split(['.', '-', '+'])
+        .map(|p| p.parse::<u32>());
+    match (parts.next(), parts.next(), parts.next()) {
+        (Some(Ok(major)), Some(Ok(minor)), Some(Ok(patch))) => {
+            (major, minor, patch) >= OLLAMA_LOGPROBS_SINCE
+        }
+        _ => false,
+    }
+}
+
 /// Whether a `/props` reply is llama-server's.
 pub(crate) fn is_llama_props(reply: Option<&Value>) -> bool {
     reply.is_some_and(|v| v.get("default_generation_settings").is_some())
@@ -261,5 +315,31 @@ mod tests {
             &json!({"default_generation_settings": {}})
         )));
         assert!(!is_llama_props(Some(&json!({}))));
+    }
+
+    #[test]
+    fn ollama_gives_logprobs_from_0_12_11() {
+        for (version, gives) in [
+            ("0.12.11", true),
+            ("0.13.0", true),
+            ("1.0.0", true),
+            ("v0.12.11", true),
+            ("0.12.11-rc1", true),
+            ("0.12.10", false),
+            ("0.11.99", false),
+            ("0.0.0", false),
+            ("0.12", false),
+            ("dev", false),
+            ("", false),
+        ] {
+            assert_eq!(
+                ollama_gives_logprobs(Some(&json!({ "version": version }))),
+                gives,
+                "{version}"
+            );
+        }
+        assert!(!ollama_gives_logprobs(Some(&json!({"version": 12}))));
+        assert!(!ollama_gives_logprobs(None));
+        assert!(ServerKind::ALL.iter().all(|k| k.gives_logprobs()));
     }
 }

@@ -513,12 +513,18 @@ async fn logprobs_are_mapped_to_steps() {
     assert_eq!(body["logprobs"], true);
     assert_eq!(body["top_logprobs"], 5);
 
-    // Asked for log-probabilities and got none: a clear error, not an empty list.
+    // Asked for log-probabilities from a kind that gives them, and got none: a typed remote failure
+    // saying how to configure such a server, not an empty list.
     server.plan([Step::Reply(Canned::completion("B"))]);
     let request =
         ChatRequest::new(vec![Message::user("Answer with a letter.")]).with_top_logprobs(5);
     let err = bounded(vlm.chat(request)).await.unwrap_err();
-    assert!(matches!(err, Error::Unsupported { .. }), "{err:?}");
+    assert_eq!(
+        failure_kind(&err),
+        Some(FailureKind::MissingLogprobs),
+        "{err:?}"
+    );
+    assert!(err.to_string().contains("with_logprobs"), "{err}");
 }
 
 /// A tracing subscriber writing into a shared buffer.

@@ -230,9 +230,10 @@ async fn detects_new_and_old_vllm_and_takes_the_served_model() {
             )
             .route("/version", Canned::json(200, json!({"version": version})));
         let vlm = auto(&server);
-        assert!(!vlm.capabilities().regex(), "unknown until detected");
+        let built = vlm.capabilities();
+        assert!(!built.regex(), "unknown when built");
         assert_eq!(bounded(vlm.detect()).await.unwrap(), kind);
-        assert!(vlm.capabilities().regex());
+        assert_eq!(vlm.capabilities(), built, "detection leaves them as built");
         assert_eq!(
             bounded(vlm.model()).await.unwrap(),
             "allenai/Molmo-7B-D-0924"
@@ -314,22 +315,36 @@ async fn detects_ollama_and_falls_back_to_openai() {
     assert_eq!(generic.get_hits(), 3, "models, api/version, props");
 }
 
+/// Detection's failures, each through `detect` on a built client and through `HttpVlmBuilder::connect`
+/// (which detects before returning the client).
+async fn detection_failure(url: String) -> [Error; 2] {
+    let builder = || {
+        HttpVlm::builder()
+            .with_base_url(url.clone())
+            .with_retry(RetryPolicy::none())
+    };
+    let detected = bounded(builder().build().unwrap().detect()).await;
+    let connected = bounded(builder().connect()).await;
+    [detected.unwrap_err(), connected.unwrap_err()]
+}
+
 #[tokio::test]
 async fn detection_reports_refusals_and_missing_models() {
     let locked = ok_server().await;
     locked.route("/v1/models", Canned::error(401, "missing bearer token"));
-    let err = bounded(auto(&locked).detect()).await.unwrap_err();
-    assert!(
-        matches!(
-            err,
-            Error::Remote {
-                status: Some(401),
-                ..
-            }
-        ),
-        "{err:?}"
-    );
-    assert!(err.to_string().contains("missing bearer token"), "{err}");
+    for err in detection_failure(locked.base_url()).await {
+        assert!(
+            matches!(
+                err,
+                Error::Remote {
+                    status: Some(401),
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+        assert!(err.to_string().contains("missing bearer token"), "{err}");
+    }
 
     let empty = ok_server().await;
     let err = bounded(auto(&empty).chat(turn1(scene(2, 2))))
@@ -337,21 +352,21 @@ async fn detection_reports_refusals_and_missing_models() {
         .unwrap_err();
     assert!(matches!(err, Error::Config { .. }), "{err:?}");
     assert!(err.to_string().contains("AMBRES_HTTP_MODEL"), "{err}");
+    for err in detection_failure(empty.base_url()).await {
+        assert!(err.to_string().contains("AMBRES_HTTP_MODEL"), "{err}");
+    }
 
     let port = {
         let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
         listener.local_addr().unwrap().port()
     };
-    let nobody = HttpVlm::builder()
-        .with_base_url(format!("http://127.0.0.1:{port}/v1"))
-        .build()
-        .unwrap();
-    let err = bounded(nobody.detect()).await.unwrap_err();
-    assert_eq!(
-        failure_kind(&err),
-        Some(FailureKind::ConnectionRefused),
-        "{err:?}"
-    );
+    for err in detection_failure(format!("http://127.0.0.1:{port}/v1")).await {
+        assert_eq!(
+            failure_kind(&err),
+            Some(FailureKind::ConnectionRefused),
+            "{err:?}"
+        );
+    }
 }
 
 #[tokio::test]

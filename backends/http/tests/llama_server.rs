@@ -57,6 +57,8 @@ async fn start(binary: &Path, model: &Path) -> (ServerGuard, String) {
         .arg(model)
         // One thread: ggml's workers spin while they wait, which collapses on a loaded 2-core machine.
         .args(["--ctx-size", "4096", "--threads", "1", "--parallel", "2"])
+        // `/metrics` counts the model's decode calls: the kit's "no model call" half.
+        .arg("--metrics")
         .stdin(Stdio::null())
         .stdout(log_file.try_clone().expect("log handle"))
         .stderr(log_file)
@@ -113,15 +115,19 @@ async fn ambres_turns_and_knowno_logprobs_through_llama_server() {
     let model = ambres_test_support::require_fixture!("models/SmolLM2-135M-Instruct.Q4_1.gguf");
     let (server, base_url) = start(&binary, &model).await;
 
-    // Nothing configured but the URL: kind and model are detected.
+    // Nothing configured but the URL: kind, model and log-probabilities are detected before the first
+    // request, and the capabilities say so from the start.
     let vlm = Arc::new(
         HttpVlm::builder()
             .with_base_url(&base_url)
             .with_image_input(false)
             .with_timeout(Duration::from_secs(120))
-            .build()
+            .connect()
+            .await
             .expect("client"),
     );
+    let connected = vlm.capabilities();
+    assert!(connected.logprobs() && !connected.regex(), "{connected:?}");
     assert_eq!(vlm.detect().await.expect("detect"), ServerKind::LlamaServer);
 
     // The AmbRes text turns through core's roles, few-shot ("AmbRes-prompt": a 135M model needs the
@@ -250,15 +256,35 @@ async fn ambres_turns_and_knowno_logprobs_through_llama_server() {
         let reply = done.expect("task").expect("concurrent reply");
         TaskObjects::from_model_text(reply.text()).expect("valid");
     }
+    assert_eq!(vlm.capabilities(), connected, "unchanged by the requests");
     drop(server);
+}
+
+/// `llamacpp:n_decode_total` from the server's `/metrics` (one blocking localhost GET; the kit asks
+/// from a synchronous closure).
+fn decode_calls(address: &str) -> usize {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(address).expect("metrics connection");
+    stream
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .expect("read timeout");
+    write!(
+        stream,
+        "GET /metrics HTTP/1.1\r\nHost: {address}\r\nConnection: close\r\n\r\n"
+    )
+    .expect("metrics request");
+    let mut text = String::new();
+    stream.read_to_string(&mut text).expect("metrics reply");
+    text.lines()
+        .find_map(|line| line.strip_prefix("llamacpp:n_decode_total "))
+        .and_then(|value| value.trim().parse::<f64>().ok())
+        .unwrap_or_else(|| panic!("no n_decode_total in /metrics:\n{text}")) as usize
 }
 
 /// The kit's backend: a fresh `llama-server` with SmolLM2 per property (stopped with the target), a
 /// text-only client configured as `llama-server` (no regex), so capability errors are shown.
 async fn kit_target() -> Option<ambres_test_support::conformance::Target> {
-    let binary = ambres_test_support::fixture("bin/llama-server")?;
-    let model = ambres_test_support::fixture("models/SmolLM2-135M-Instruct.Q4_1.gguf")?;
-    let (server, base_url) = start(&binary, &model).await;
+    let (server, base_url) = kit_server().await?;
     let vlm = HttpVlm::builder()
         .with_base_url(&base_url)
         .with_model("smollm2")
@@ -268,13 +294,51 @@ async fn kit_target() -> Option<ambres_test_support::conformance::Target> {
         .build()
         .expect("client");
     Some(
-        ambres_test_support::conformance::Target::new(Arc::new(vlm))
+        counted(vlm, &base_url)
             .with_max_tokens(64)
             .with_guard(server),
     )
 }
 
+/// A fresh `llama-server` with SmolLM2 for one kit property (`None`: the fixtures are absent).
+async fn kit_server() -> Option<(ServerGuard, String)> {
+    let binary = ambres_test_support::fixture("bin/llama-server")?;
+    let model = ambres_test_support::fixture("models/SmolLM2-135M-Instruct.Q4_1.gguf")?;
+    Some(start(&binary, &model).await)
+}
+
+/// The kit's target for `vlm`, whose model calls are the server's decode calls.
+fn counted(vlm: HttpVlm, base_url: &str) -> ambres_test_support::conformance::Target {
+    let address = base_url
+        .trim_start_matches("http://")
+        .trim_end_matches("/v1")
+        .to_string();
+    ambres_test_support::conformance::Target::new(Arc::new(vlm))
+        .with_model_calls(move || decode_calls(&address))
+}
+
+/// A client built with nothing but the URL and no `connect`: it could not know the server before its
+/// first request, so it claims no log-probabilities and no regexes, and the kit's requests for them are
+/// refused without a decode call.
+async fn unknown_kind_target() -> Option<ambres_test_support::conformance::Target> {
+    let (server, base_url) = kit_server().await?;
+    let vlm = HttpVlm::builder()
+        .with_base_url(&base_url)
+        .with_timeout(Duration::from_secs(120))
+        .build()
+        .expect("client");
+    assert!(!vlm.capabilities().logprobs(), "the kit's case is shown");
+    Some(counted(vlm, &base_url).with_guard(server))
+}
+
 /// Every property of the kit against the real server.
 mod conformance {
     ambres_test_support::vlm_conformance!(super::kit_target);
+}
+
+/// The capability property on the client that was not told the kind.
+mod unknown_kind {
+    ambres_test_support::vlm_conformance!(super::unknown_kind_target;
+        capability_errors_come_before_any_model_call,
+    );
 }

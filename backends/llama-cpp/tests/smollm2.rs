@@ -13,7 +13,7 @@ use ambres_core::outputs::{
 use ambres_core::prompts;
 use ambres_core::scene::Observation;
 use ambres_llama_cpp::LlamaCppModel;
-use ambres_test_support::require_fixture;
+use ambres_test_support::{require_fixture, tabletop};
 use common::{SMOLLM2, assert_schema_valid, builder, load};
 
 /// One shared model per test process (loading is the slow part).
@@ -166,63 +166,23 @@ fn kv_cache_reuse_gives_the_same_result_as_a_fresh_evaluation() {
 fn ambiguity_schema_replies_are_valid_for_50_tasks() {
     let Some(model) = smollm2() else { return };
     let vlm = model.clone().into_vlm();
-    let objects = [
-        ("red block", "blue block", "green bowl"),
-        ("yellow cube", "yellow bowl", "red bowl"),
-        ("purple block", "pink block", "gray bowl"),
-        ("cyan bowl", "orange block", "brown block"),
-        ("green block", "green bowl", "blue bowl"),
-    ];
-    let templates = [
-        "Put the {a} in the {c}.",
-        "Pick up the {b}.",
-        "Stack the {a} on the {b}.",
-        "Move the block into the {c}.",
-        "Put the {b} near the bowl.",
-        "Bring me the {a}.",
-        "Place the block next to the {c}.",
-        "Grasp the {b}.",
-        "Put some blocks in the {c}.",
-        "Put the {a} on the left of the {b}.",
-    ];
-    let mut tasks = Vec::new();
-    for (a, b, c) in objects {
-        for template in templates {
-            let task = template
-                .replace("{a}", a)
-                .replace("{b}", b)
-                .replace("{c}", c);
-            tasks.push((format!("{a}, {b}, {c}"), task));
-        }
-    }
+    let tasks = tabletop::tasks();
     assert_eq!(tasks.len(), 50);
     let mut ambiguous = 0;
     for (i, (scene, task)) in tasks.iter().enumerate() {
-        let mut messages = vec![Message::user(format!(
-            "Objects on the table: {scene}.\n{}",
-            prompts::task_text(task)
-        ))];
+        let messages = vec![tabletop::first_message(scene, task)];
         let ground = vlm
-            .generate(
-                &ChatRequest::new(messages.clone())
-                    .with_constraint(TaskObjects::constraint())
-                    .with_max_tokens(48),
-            )
+            .generate(&tabletop::turn1(messages.clone()))
             .unwrap_or_else(|e| panic!("task {i} {task:?}, turn 1: {e}"));
         assert_schema_valid(TASK_OBJECTS_SCHEMA, ground.text());
-        messages.push(Message::assistant(ground.text()));
-        messages.push(prompts::ambiguity_turn());
         let verdict = vlm
-            .generate(
-                &ChatRequest::new(messages)
-                    .with_constraint(AmbiguityVerdict::constraint())
-                    .with_sampling(Sampling::Temperature {
-                        temperature: 0.7,
-                        top_p: 0.95,
-                        seed: i as u64,
-                    })
-                    .with_max_tokens(192),
-            )
+            .generate(&tabletop::turn2(messages, ground.text()).with_sampling(
+                Sampling::Temperature {
+                    temperature: 0.7,
+                    top_p: 0.95,
+                    seed: i as u64,
+                },
+            ))
             .unwrap_or_else(|e| panic!("task {i} {task:?}, turn 2: {e}"));
         assert_schema_valid(AMBIGUITY_SCHEMA, verdict.text());
         let value: serde_json::Value = serde_json::from_str(verdict.text()).unwrap();
@@ -486,10 +446,7 @@ fn fast_forward_keeps_the_greedy_replies_of_the_ambres_turns() {
     for (scene, task) in tasks {
         // The few-shot mode (AmbRes-prompt): two example dialogues, then the task.
         let mut messages = prompts::few_shot_examples();
-        messages.push(Message::user(format!(
-            "Objects on the table: {scene}.\n{}",
-            prompts::task_text(task)
-        )));
+        messages.push(tabletop::first_message(scene, task));
         for (turn, constraint, schema) in [
             (1, TaskObjects::constraint(), TASK_OBJECTS_SCHEMA),
             (2, AmbiguityVerdict::constraint(), AMBIGUITY_SCHEMA),
