@@ -34,6 +34,11 @@
 //! does (PIL-exact resampling), encoded once per `Observation::id`, and their projected features take the
 //! place of the prompt's image token.
 //!
+//! ## SAM (segmentation)
+//! [`SamBuilder`] loads a SAM (ViT) or MobileSAM (TinyViT) checkpoint in the official key naming (safetensors)
+//! as [`CandleSam`], an `ambres_core` `Segmenter`: labelled points and boxes in, scored masks out, the image
+//! embedding cached per `Observation::id`.
+//!
 //! ## LoRA
 //! [`CandleBuilder::with_lora`] merges a PEFT LoRA adapter (`adapter_config.json` + `adapter_model.safetensors`:
 //! `q/k/v/o_proj`, `gate/up/down_proj`, `lm_head`; `lora_alpha / r` or rsLoRA scaling) into the weights at
@@ -45,15 +50,18 @@
 #![deny(missing_docs)]
 
 mod gguf;
+mod imageops;
 mod llava;
 mod lora;
 mod model;
 mod runtime;
+mod sam;
 mod session;
 mod text;
 
 pub use candle_core::Device;
 pub use llava::{DEFAULT_IMAGE_CACHE, LlavaBuilder, LlavaModel, LlavaSession};
 pub use model::{CandleBuilder, CandleModel, DEFAULT_BATCH_SIZE, DEFAULT_CONTEXT_SIZE};
+pub use sam::{CandleSam, DEFAULT_SAM_IMAGE_CACHE, SamBuilder};
 pub use session::CandleSession;
 pub use text::SUPPORTED_ARCHITECTURES;
