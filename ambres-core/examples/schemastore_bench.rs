@@ -19,7 +19,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use ambres_core::decoding::{CompileOptions, Constraint, Guide, TokenIndex, Vocabulary};
+use ambres_core::decoding::{
+    CompileOptions, Constraint, Guide, TokenIndex, Vocabulary, constraint_to_regex,
+};
 use serde_json::json;
 
 #[path = "../tests/schemastore/mod.rs"]
@@ -115,6 +117,10 @@ fn main() -> BoxResult<()> {
     let mut first_visit: Vec<Duration> = Vec::new();
     let mut cached: Vec<Duration> = Vec::new();
     let mut index_bytes: Vec<usize> = Vec::new();
+    let mut regex_times: Vec<Duration> = Vec::new();
+    let mut lazy_dfas = 0usize;
+    // Per compiled schema: (regex → DFA, the first mask's walk and the rest) in ms.
+    let mut phases: Vec<(f64, f64)> = Vec::new();
     let mut disagreements = 0usize;
     let llg_cases = tempfile_path("schemastore-llguidance-cases.jsonl");
     let mut llg_input = std::fs::File::create(&llg_cases)?;
@@ -139,12 +145,21 @@ fn main() -> BoxResult<()> {
             ours.passing += usize::from(!outcome.marks.contains('f'));
             ours.first_masks.extend(outcome.first_mask);
             index_bytes.push(outcome.index_bytes);
-            // Advances on a fresh index (first visits, mostly) and again on the same one (cached).
-            let index = Arc::new(TokenIndex::build(
-                &Constraint::JsonSchema(case.schema.clone()),
-                &vocabulary,
-                &schemastore::options_for(&case, &options),
-            )?);
+            // The schema → regex part of the first mask.
+            let case_options = schemastore::options_for(&case, &options);
+            let constraint = Constraint::JsonSchema(case.schema.clone());
+            let t = Instant::now();
+            std::hint::black_box(constraint_to_regex(&constraint, &case_options)?);
+            regex_times.push(t.elapsed());
+            // Advances on a fresh index and again on the same one: an advance that computed a new mask is a
+            // first visit, any other a lookup (cached).
+            let index = Arc::new(TokenIndex::build(&constraint, &vocabulary, &case_options)?);
+            let stats = index.stats();
+            lazy_dfas += usize::from(stats.lazy_dfa);
+            phases.push((
+                stats.automaton_ms,
+                stats.build_ms - stats.regex_ms - stats.automaton_ms,
+            ));
             for pass in 0..2 {
                 for (instance, ids) in case.instances.iter().zip(&tokens) {
                     if !instance.valid {
@@ -152,12 +167,13 @@ fn main() -> BoxResult<()> {
                     }
                     let mut guide = Guide::new(Arc::clone(&index));
                     for &token in ids {
+                        let known = (pass == 0).then(|| index.stats().index_states);
                         let t = Instant::now();
                         if guide.advance(token).is_err() {
                             break;
                         }
                         let spent = t.elapsed();
-                        if pass == 0 {
+                        if known.is_some_and(|k| index.stats().index_states > k) {
                             &mut first_visit
                         } else {
                             &mut cached
@@ -207,7 +223,7 @@ fn main() -> BoxResult<()> {
     first_visit.sort();
     cached.sort();
     println!(
-        "ambres advance, fresh index (mostly first visits: one trie walk each): p50 {:?} p90 {:?} p99 {:?} max {:?} ({} steps)",
+        "ambres advance to a state no guide visited (builds its DFA states and mask): p50 {:?} p90 {:?} p99 {:?} max {:?} ({} steps)",
         percentile(&first_visit, 50.0),
         percentile(&first_visit, 90.0),
         percentile(&first_visit, 99.0),
@@ -215,10 +231,44 @@ fn main() -> BoxResult<()> {
         first_visit.len()
     );
     println!(
-        "ambres advance, visited states (cached masks): p50 {:?} p99 {:?} max {:?}",
+        "ambres advance to a visited state (cached mask): p50 {:?} p99 {:?} max {:?} ({} steps)",
         percentile(&cached, 50.0),
         percentile(&cached, 99.0),
-        percentile(&cached, 100.0)
+        percentile(&cached, 100.0),
+        cached.len()
+    );
+    regex_times.sort();
+    println!(
+        "ambres schema → regex (part of the first mask): p50 {:?} p90 {:?} p99 {:?} max {:?}; lazily determinized DFAs: {lazy_dfas} of {}",
+        percentile(&regex_times, 50.0),
+        percentile(&regex_times, 90.0),
+        percentile(&regex_times, 99.0),
+        percentile(&regex_times, 100.0),
+        regex_times.len()
+    );
+    let phase = |pick: fn(&(f64, f64)) -> f64| {
+        let mut v: Vec<f64> = phases.iter().map(pick).collect();
+        v.sort_by(f64::total_cmp);
+        let q = |q: f64| {
+            v.get(((q / 100.0) * v.len().saturating_sub(1) as f64).round() as usize)
+                .copied()
+                .unwrap_or(0.0)
+        };
+        format!(
+            "p50 {:.2} ms p90 {:.2} ms p99 {:.2} ms max {:.2} ms",
+            q(50.0),
+            q(90.0),
+            q(99.0),
+            q(100.0)
+        )
+    };
+    println!(
+        "ambres regex → NFA/DFA (part of the first mask): {}",
+        phase(|p| p.0)
+    );
+    println!(
+        "ambres first trie walk and the rest (part of the first mask): {}",
+        phase(|p| p.1)
     );
     index_bytes.sort();
     let kib = |q: f64| {
@@ -268,10 +318,13 @@ fn blow_ups(vocabulary: &Arc<Vocabulary>, options: &CompileOptions) {
                 let index = Arc::new(index);
                 let guide = Guide::new(Arc::clone(&index));
                 std::hint::black_box(guide.mask());
+                let elapsed = t.elapsed();
                 println!(
-                    "  {label}: {} ({} DFA states)",
-                    format_ms(t.elapsed()),
-                    index.stats().dfa_states
+                    "  {label}: {} ({} DFA states built, lazy DFA: {}, {} KiB)",
+                    format_ms(elapsed),
+                    index.stats().dfa_states,
+                    index.stats().lazy_dfa,
+                    index.stats().index_bytes / 1024
                 );
             }
             Err(e) => println!("  {label}: refused after {}: {e}", format_ms(t.elapsed())),

@@ -102,8 +102,9 @@ fn evict(entries: &mut Entries, keep: Option<&Key>) {
 /// not cached (the next caller builds again). The cache holds at most [`DEFAULT_COMPILE_CACHE_BYTES`] of
 /// indexes unless [`set_compile_cache_max_bytes`] says otherwise; [`clear_compile_cache`] empties it.
 /// A new index is returned as soon as its first mask is ready; a background thread then computes its other
-/// masks ([`TokenIndex::complete`]), so that a cached constraint's later generations never walk the trie
-/// (guides running meanwhile compute what they reach first themselves).
+/// masks ([`TokenIndex::complete`]) while that takes at most half of `max_dfa_states` and of
+/// `max_index_bytes` (a lazy DFA is determinized on the way), so that a cached constraint's later
+/// generations rarely walk the trie (guides running meanwhile compute what they reach first themselves).
 pub fn compile(
     constraint: &Constraint,
     vocabulary: &Arc<Vocabulary>,
@@ -155,7 +156,7 @@ pub fn compile(
 }
 
 /// Hands `index` to the one background thread that completes cached indexes, in order. The thread holds
-/// only a weak reference: an index dropped meanwhile is skipped. A completion that hits `max_index_bytes`
+/// only a weak reference: an index dropped meanwhile is skipped. A completion that reaches half of a limit
 /// stops there; the index stays lazy.
 fn complete_in_background(index: &Arc<TokenIndex>) {
     static WORKER: OnceLock<Mutex<Option<Sender<Weak<TokenIndex>>>>> = OnceLock::new();
@@ -166,8 +167,9 @@ fn complete_in_background(index: &Arc<TokenIndex>) {
             .spawn(move || {
                 for index in receive {
                     if let Some(index) = index.upgrade() {
-                        // An error leaves the rest lazy: guides report it where they reach it.
-                        let _ = index.complete();
+                        // Stopping at half the limits, or an error, leaves the rest lazy: guides
+                        // compute (or report) what they reach themselves.
+                        let _ = index.complete_leaving_room();
                     }
                 }
             });

@@ -38,16 +38,23 @@ pub(crate) struct ByteDfa {
 
 impl ByteDfa {
     /// Compiles `pattern` so that a byte string is accepted iff the whole string matches it.
+    #[cfg(test)]
     pub fn build(pattern: &str, limits: DfaLimits) -> Result<ByteDfa> {
+        Self::from_nfa(&Self::nfa(pattern, limits)?, limits)
+    }
+
+    /// The Thompson NFA of `pattern` (UTF-8, no capture states), bounded by `nfa_bytes`.
+    pub fn nfa(pattern: &str, limits: DfaLimits) -> Result<thompson::NFA> {
         let syntax = regex_automata::util::syntax::Config::new()
             .unicode(true)
             .utf8(true);
-        let nfa = thompson::Compiler::new()
+        thompson::Compiler::new()
             .syntax(syntax)
             .configure(
                 thompson::Config::new()
                     .nfa_size_limit(Some(limits.nfa_bytes))
                     .shrink(false)
+                    .which_captures(thompson::WhichCaptures::None)
                     .utf8(true),
             )
             .build(pattern)
@@ -59,7 +66,11 @@ impl ByteDfa {
                 None => Error::InvalidRegex {
                     reason: err.to_string(),
                 },
-            })?;
+            })
+    }
+
+    /// Determinizes `nfa` (whole-text semantics), trims it and minimizes it.
+    pub fn from_nfa(nfa: &thompson::NFA, limits: DfaLimits) -> Result<ByteDfa> {
         let dfa = dense::Builder::new()
             .configure(
                 dense::Config::new()
@@ -70,7 +81,7 @@ impl ByteDfa {
                     .determinize_size_limit(Some(limits.determinize_bytes))
                     .dfa_size_limit(Some(limits.dfa_bytes)),
             )
-            .build_from_nfa(&nfa)
+            .build_from_nfa(nfa)
             .map_err(|err| {
                 if err.is_size_limit_exceeded() {
                     Error::LimitExceeded {
@@ -383,6 +394,7 @@ impl ByteDfa {
     }
 
     /// The start state, or [`DEAD`] when the language is empty.
+    #[cfg(test)]
     pub fn start(&self) -> u32 {
         self.start
     }
@@ -393,12 +405,14 @@ impl ByteDfa {
     }
 
     /// The state after `byte` from `state` ([`DEAD`] when none). `state` must be live.
+    #[cfg(test)]
     #[inline]
     pub fn next(&self, state: u32, byte: u8) -> u32 {
         self.table[state as usize * self.class_count + self.classes[byte as usize] as usize]
     }
 
     /// The state after `bytes` from `state`, or [`DEAD`].
+    #[cfg(test)]
     #[inline]
     pub fn walk(&self, mut state: u32, bytes: &[u8]) -> u32 {
         for &byte in bytes {
@@ -411,6 +425,7 @@ impl ByteDfa {
     }
 
     /// Whether the text read so far, ending in `state`, matches the whole pattern.
+    #[cfg(test)]
     #[inline]
     pub fn is_accepting(&self, state: u32) -> bool {
         self.accepting[state as usize]
@@ -449,9 +464,15 @@ impl ByteDfa {
         distance
     }
 
-    /// Bytes held by the transition table and flags.
-    pub fn memory_bytes(&self) -> usize {
-        self.table.len() * 4 + self.accepting.len() + 256
+    /// Byte → class map, class count, transition table, accepting flags and start state.
+    pub fn into_parts(self) -> ([u8; 256], usize, Vec<u32>, Vec<bool>, u32) {
+        (
+            self.classes,
+            self.class_count,
+            self.table,
+            self.accepting,
+            self.start,
+        )
     }
 
     /// Row of `state` in the table, indexed by byte class.
@@ -459,80 +480,6 @@ impl ByteDfa {
     pub(crate) fn row(&self, state: u32) -> &[u32] {
         let at = state as usize * self.class_count;
         &self.table[at..at + self.class_count]
-    }
-
-    /// Whether every plain character (a Unicode scalar value of U+0020 or above other than `"` and `\`, in
-    /// UTF-8) leads from `state` back to `state`, so that any text of plain characters does too.
-    ///
-    /// Cost: about 100 lookups for ASCII and a few hundred for the multi-byte lead/continuation ranges.
-    pub fn is_string_loop(&self, state: u32) -> bool {
-        let ascii = (0x20..0x80u8).filter(|&b| b != b'"' && b != b'\\');
-        for byte in ascii {
-            if self.next(state, byte) != state {
-                return false;
-            }
-        }
-        // Each UTF-8 shape: the lead byte range, then the range of each continuation byte.
-        const TAIL: (u8, u8) = (0x80, 0xBF);
-        type Shape = (u8, u8, &'static [(u8, u8)]);
-        let shapes: [Shape; 7] = [
-            (0xC2, 0xDF, &[TAIL]),
-            (0xE0, 0xE0, &[(0xA0, 0xBF), TAIL]),
-            (0xE1, 0xEC, &[TAIL, TAIL]),
-            (0xED, 0xED, &[(0x80, 0x9F), TAIL]),
-            (0xEE, 0xEF, &[TAIL, TAIL]),
-            (0xF0, 0xF0, &[(0x90, 0xBF), TAIL, TAIL]),
-            (0xF1, 0xF4, &[TAIL, TAIL, TAIL]),
-        ];
-        let mut current: Vec<u32> = Vec::new();
-        let mut next: Vec<u32> = Vec::new();
-        for (lead_lo, lead_hi, tails) in shapes {
-            // F4 allows only 80–8F next; handle it as its own shape below.
-            let lead_hi = if lead_lo == 0xF1 { 0xF3 } else { lead_hi };
-            current.clear();
-            for lead in lead_lo..=lead_hi {
-                current.push(self.next(state, lead));
-            }
-            if !self.follow(&mut current, &mut next, tails, state) {
-                return false;
-            }
-        }
-        current.clear();
-        current.push(self.next(state, 0xF4));
-        self.follow(&mut current, &mut next, &[(0x80, 0x8F), TAIL, TAIL], state)
-    }
-
-    /// Follows `tails` from the states in `current`; true when nothing dies and all end in `home`.
-    fn follow(
-        &self,
-        current: &mut Vec<u32>,
-        next: &mut Vec<u32>,
-        tails: &[(u8, u8)],
-        home: u32,
-    ) -> bool {
-        current.sort_unstable();
-        current.dedup();
-        for &(lo, hi) in tails {
-            next.clear();
-            for &state in current.iter() {
-                if state == DEAD {
-                    return false;
-                }
-                for byte in lo..=hi {
-                    next.push(self.next(state, byte));
-                }
-            }
-            next.sort_unstable();
-            next.dedup();
-            std::mem::swap(current, next);
-        }
-        current.iter().all(|&s| s == home)
-    }
-
-    /// Byte → class map.
-    #[inline]
-    pub(crate) fn classes(&self) -> &[u8; 256] {
-        &self.classes
     }
 }
 
@@ -600,22 +547,6 @@ mod tests {
         let partial = dfa.walk(dfa.start(), &[0xE2, 0x98]);
         assert_ne!(partial, DEAD);
         assert!(!dfa.is_accepting(partial));
-    }
-
-    #[test]
-    fn string_body_loops_are_recognised() {
-        let dfa = ByteDfa::build(r#""(?:[^"\\\x00-\x1F]|\\["\\/bfnrt])*""#, limits()).unwrap();
-        let body = dfa.next(dfa.start(), b'"');
-        assert!(dfa.is_string_loop(body));
-        assert!(!dfa.is_string_loop(dfa.start()));
-        let escape = dfa.next(body, b'\\');
-        assert!(!dfa.is_string_loop(escape));
-        // A class missing one character is not a loop.
-        let dfa = ByteDfa::build(r#""[^"\\\x00-\x1Fé]*""#, limits()).unwrap();
-        assert!(!dfa.is_string_loop(dfa.next(dfa.start(), b'"')));
-        // Nor is a body without 4-byte characters.
-        let dfa = ByteDfa::build(r#""[^"\\\x00-\x1F\x{10000}-\x{10FFFF}]*""#, limits()).unwrap();
-        assert!(!dfa.is_string_loop(dfa.next(dfa.start(), b'"')));
     }
 
     #[test]

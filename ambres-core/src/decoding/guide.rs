@@ -60,7 +60,7 @@ impl Guide {
             self.allowed = self.index.empty();
             return Ok(());
         }
-        let cursor = self.index.step(self.cursor, token);
+        let cursor = self.index.step(self.cursor, token)?;
         self.allowed = self.index.allowed(cursor)?;
         self.cursor = cursor;
         Ok(())
@@ -107,19 +107,12 @@ impl Guide {
         {
             return narrowed;
         }
-        let vocabulary = self.index.vocabulary();
         if scratch.len() != mask.len() {
             *scratch = TokenMask::new(mask.len());
         } else {
             scratch.words_mut().fill(0);
         }
-        for token in mask.iter_ones() {
-            let keep = vocabulary.is_eos(token)
-                || self.index.distance(self.index.step(self.cursor, token)) as usize <= after;
-            if keep {
-                scratch.insert(token);
-            }
-        }
+        self.index.filter_within(self.cursor, mask, after, scratch);
         scratch
     }
 

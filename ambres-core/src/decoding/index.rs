@@ -5,20 +5,24 @@
 //! when a guide first reaches their state and kept (deduplicated: states with the same allowed set share
 //! one), so the first mask is ready after one walk and later visits are lookups. With a vocabulary that
 //! has a token for every single byte (byte-level BPE, SentencePiece byte fallback, tiktoken), every live
-//! DFA state can still finish, which is what makes computing on demand safe; other vocabularies are
-//! indexed eagerly at build time, leaving out the tokens that lead where no token sequence can finish.
+//! DFA state can still finish, which is what makes computing on demand safe; then the DFA itself is
+//! determinized on demand too (see [`super::automaton`]): the first mask costs the regex's NFA and the few
+//! DFA states its walk reaches, not the whole DFA. Other vocabularies are indexed eagerly at build time
+//! over the complete minimal DFA, leaving out the tokens that lead where no token sequence can finish.
 //! [`TokenIndex::complete`] computes every remaining mask at once (the compile cache does it in the
-//! background for the schemas it keeps).
+//! background for the schemas it keeps, leaving half of the limits to guides).
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Instant;
 
 use serde::Serialize;
 
-use super::dfa::{ByteDfa, DEAD};
+use super::automaton::{self, Automaton};
+use super::dfa::DEAD;
 use super::mask::TokenMask;
+use super::states::StateTable;
 use super::trie::{TokenTrie, VocabularyTries};
 use super::{CompileOptions, Constraint, Vocabulary, constraint_to_regex};
 use crate::error::{Error, Result};
@@ -29,20 +33,28 @@ use crate::error::{Error, Result};
 pub struct IndexStats {
     /// Length of the regex the constraint compiled to.
     pub regex_bytes: usize,
-    /// Live DFA states (reachable from start and able to reach a match).
+    /// Live DFA states (reachable from start and able to reach a match): all of them for a complete DFA,
+    /// those built so far for a lazy one (see `lazy_dfa`).
     pub dfa_states: usize,
     /// States whose mask is known so far (all the states tokens reach, once eager or complete).
     pub index_states: usize,
     /// Distinct masks so far, after deduplication.
     pub unique_masks: usize,
-    /// Bytes held by the index so far: masks, DFA table, state maps (not the shared vocabulary and its
-    /// trie). Bounded by `max_index_bytes`.
+    /// Bytes held by the index so far: masks, DFA (table, and a lazy DFA's NFA and state sets), state
+    /// maps (not the shared vocabulary and its trie). Bounded by `max_index_bytes`.
     pub index_bytes: usize,
     /// Wall time of the build (regex, DFA, and the masks computed at build time: the first one, or all of
     /// them for an eager index), in milliseconds.
     pub build_ms: f64,
+    /// Of `build_ms`: the constraint to its regex, in milliseconds.
+    pub regex_ms: f64,
+    /// Of `build_ms`: the regex to the DFA the index walks (its NFA, and for a complete DFA the whole
+    /// determinization and minimization), in milliseconds.
+    pub automaton_ms: f64,
     /// Whether masks are computed on first visit (false: all computed at build time).
     pub lazy: bool,
+    /// Whether DFA states are determinized on first visit (false: the whole minimal DFA was built first).
+    pub lazy_dfa: bool,
 }
 
 /// A state's allowed tokens.
@@ -56,19 +68,23 @@ pub(crate) struct Allowed {
 /// Allowed tokens per reachable DFA state for one (constraint, vocabulary) pair. `Send + Sync`; share it
 /// behind `Arc` and give each request a [`super::Guide`].
 ///
-/// Cost: building determinizes the regex into a DFA and walks the token trie from the start state (the
-/// first mask); each state a guide reaches later costs one trie walk on its first visit (concurrent guides
-/// may walk the same state once each; one result is kept), then a lookup. Walks prune at the first dead
-/// byte, so states in fixed text are nearly free; a state inside a JSON string body allows the plain
-/// tokens (complete text without `"`, `\` or controls) in bulk and walks only the other tokens. Memory:
-/// the DFA table plus one bitset per distinct allowed set (19 KB at 151k tokens), at most
-/// `max_index_bytes` in all (a visit past it is [`Error::LimitExceeded`] from [`super::Guide::advance`]).
+/// Cost: building compiles the regex into an NFA and walks the token trie from the start state (the first
+/// mask), determinizing only the DFA states that walk reaches (a vocabulary without every byte as a token,
+/// or a regex with look-around, determinizes and minimizes the whole DFA first); each state a guide reaches
+/// later costs one trie walk on its first visit (building the DFA states it passes; concurrent guides wait
+/// for one another's walks), then a lookup. Walks prune at the first dead byte, so states in fixed text are
+/// nearly free; a state inside a JSON string body allows the plain tokens (complete text without `"`, `\`
+/// or controls) in bulk and walks only the other tokens. Memory: the DFA (table, and for a lazy one the
+/// NFA and each state's set of NFA states) plus one bitset per distinct allowed set (19 KB at 151k tokens),
+/// at most `max_index_bytes` in all, and a lazy DFA at most `max_dfa_states` states and `max_dfa_bytes`
+/// (a visit past a limit is [`Error::LimitExceeded`] from [`super::Guide::advance`]).
 #[derive(Debug)]
 pub struct TokenIndex {
     vocabulary: Arc<Vocabulary>,
-    dfa: ByteDfa,
+    /// The DFA, complete or built on demand (walks hold the lock; see [`Automaton`]).
+    dfa: Mutex<Automaton>,
     /// Per DFA state, once known: its allowed tokens.
-    allowed: Vec<OnceLock<Allowed>>,
+    allowed: StateTable<Allowed>,
     /// The first step's mask when the vocabulary strips a leading space (see
     /// [`Vocabulary::strips_leading_space`]).
     initial: Option<Allowed>,
@@ -78,23 +94,21 @@ pub struct TokenIndex {
     lazy: bool,
     /// The distinct masks, with the bytes they hold.
     store: Mutex<MaskStore>,
-    /// Per DFA state: 0 not yet known, 1 a string body, 2 not.
-    string_loop: Vec<AtomicU8>,
-    /// Per DFA state: the fewest bytes to an accepting state.
-    distance: Vec<u32>,
-    /// The largest of `distance`.
+    /// At least the largest distance to a complete text of any state (exact for a complete DFA).
     max_distance: u32,
     /// Per DFA state, computed on first use: the largest `distance` after any allowed non-EOS token.
-    max_next_distance: Vec<OnceLock<u32>>,
+    max_next_distance: StateTable<u32>,
     /// Per DFA state, computed the first time a token budget narrows a step there: its allowed tokens
     /// grouped by the distance left after them (`None` when they have too many distinct distances).
-    narrowing: Vec<OnceLock<Option<Narrowing>>>,
+    narrowing: StateTable<Option<Narrowing>>,
     /// Bytes the narrowing masks hold, at most [`NARROWING_BYTES_LIMIT`].
     narrowing_bytes: AtomicUsize,
     /// Per byte class of the DFA: its only byte, or [`SEVERAL_BYTES`] (for [`TokenIndex::forced_bytes`]).
     class_byte: Vec<u16>,
     regex_bytes: usize,
     build_ms: f64,
+    regex_ms: f64,
+    automaton_ms: f64,
 }
 
 /// Where a guide stands: a DFA state, and whether the first token (read without its leading space) is
@@ -117,14 +131,33 @@ impl TokenIndex {
         vocabulary: &Arc<Vocabulary>,
         options: &CompileOptions,
     ) -> Result<Self> {
+        // Lazy masks need every live state to be finishable by tokens (every byte a token); then the DFA
+        // can be lazy too. Otherwise the eager index needs every state up front.
+        let lazy = vocabulary.tries().every_byte;
+        Self::build_with(constraint, vocabulary, options, lazy)
+    }
+
+    /// [`TokenIndex::build`] with the DFA lazy (where the vocabulary and regex allow it) or complete.
+    pub(crate) fn build_with(
+        constraint: &Constraint,
+        vocabulary: &Arc<Vocabulary>,
+        options: &CompileOptions,
+        lazy_dfa: bool,
+    ) -> Result<Self> {
         let started = Instant::now();
         let regex = constraint_to_regex(constraint, options)?;
-        let dfa = ByteDfa::build(&regex, options.dfa_limits())?;
-        Self::from_dfa(dfa, regex.len(), vocabulary, options, started)
+        let regex_ms = started.elapsed().as_secs_f64() * 1000.0;
+        let lazy_dfa = lazy_dfa && vocabulary.tries().every_byte;
+        let dfa = automaton::build(&regex, options.dfa_limits(), lazy_dfa)?;
+        let automaton_ms = started.elapsed().as_secs_f64() * 1000.0 - regex_ms;
+        let mut index = Self::from_dfa(dfa, regex.len(), vocabulary, options, started)?;
+        index.regex_ms = regex_ms;
+        index.automaton_ms = automaton_ms;
+        Ok(index)
     }
 
     fn from_dfa(
-        dfa: ByteDfa,
+        dfa: Automaton,
         regex_bytes: usize,
         vocabulary: &Arc<Vocabulary>,
         options: &CompileOptions,
@@ -137,47 +170,41 @@ impl TokenIndex {
         }
         let tries = vocabulary.tries();
         let lazy = tries.every_byte;
-        let states = dfa.len();
-        let distance = dfa.distances_to_accept();
-        let max_distance = distance
-            .iter()
-            .copied()
-            .filter(|&d| d != u32::MAX)
-            .max()
-            .unwrap_or(0);
         let empty = Allowed {
             mask: Arc::new(TokenMask::new(vocabulary.len())),
             continues: false,
         };
-        let fixed_bytes = dfa.memory_bytes()
-            + states * (std::mem::size_of::<OnceLock<Allowed>>() + 4 + 1 + 8 + 32)
-            + empty.mask.memory_bytes();
+        let fixed_bytes = empty.mask.memory_bytes();
         let mut index = TokenIndex {
             vocabulary: Arc::clone(vocabulary),
-            allowed: (0..states).map(|_| OnceLock::new()).collect(),
+            allowed: StateTable::default(),
             initial: None,
             empty,
             lazy,
             store: Mutex::new(MaskStore::new(options.max_index_bytes(), fixed_bytes)),
-            string_loop: (0..states).map(|_| AtomicU8::new(0)).collect(),
-            distance,
-            max_distance,
-            max_next_distance: (0..states).map(|_| OnceLock::new()).collect(),
-            narrowing: (0..states).map(|_| OnceLock::new()).collect(),
+            max_distance: dfa.max_distance(),
+            max_next_distance: StateTable::default(),
+            narrowing: StateTable::default(),
             narrowing_bytes: AtomicUsize::new(0),
-            class_byte: class_bytes(&dfa),
+            class_byte: class_bytes(dfa.classes()),
             regex_bytes,
             build_ms: 0.0,
-            dfa,
+            regex_ms: 0.0,
+            automaton_ms: 0.0,
+            dfa: Mutex::new(dfa),
         };
-        if fixed_bytes > options.max_index_bytes() {
-            return Err(index_limit(fixed_bytes, options.max_index_bytes()));
+        let structure = index.structure_bytes();
+        if fixed_bytes + structure > options.max_index_bytes() {
+            return Err(index_limit(
+                fixed_bytes + structure,
+                options.max_index_bytes(),
+            ));
         }
         index.initial = if lazy {
             // Every live state can finish: the first mask now, the others on first visit.
-            let start = index.dfa.start();
+            let start = index.lock_dfa().start();
             if vocabulary.strips_leading_space() {
-                let result = Walker::new(&index, false).walk(start, true);
+                let result = index.walk_at(start, true)?;
                 Some(index.intern(start, result)?)
             } else {
                 index.allowed_at(start)?;
@@ -190,16 +217,42 @@ impl TokenIndex {
         Ok(index)
     }
 
+    /// The DFA, locked (a poisoned lock is taken over: the automaton is only ever extended).
+    fn lock_dfa(&self) -> MutexGuard<'_, Automaton> {
+        self.dfa.lock().unwrap_or_else(|poison| poison.into_inner())
+    }
+
+    /// Bytes of the DFA and the per-state tables (not the masks).
+    fn structure_bytes(&self) -> usize {
+        let dfa = self.lock_dfa().memory_bytes();
+        dfa + self.allowed.memory_bytes()
+            + self.max_next_distance.memory_bytes()
+            + self.narrowing.memory_bytes()
+    }
+
+    /// One trie walk from `state` (with `first`, a leading space is read as nothing), determinizing the
+    /// states it reaches; [`Error::LimitExceeded`] when the DFA hits a limit on the way.
+    fn walk_at(&self, state: u32, first: bool) -> Result<WalkResult> {
+        let mut dfa = self.lock_dfa();
+        let result = Walker::new(&mut dfa, &self.vocabulary, false).walk(state, first);
+        match dfa.take_failure() {
+            Some(error) => Err(error),
+            None => Ok(result),
+        }
+    }
+
     /// Walks every state tokens reach, finds the states from which no token sequence finishes, walks again
     /// the states that lead into them leaving those tokens out, and stores every mask. Returns the first
     /// step's mask of a space-stripping vocabulary.
     fn build_eagerly(&self) -> Result<Option<Allowed>> {
-        let dfa = &self.dfa;
+        let mut guard = self.lock_dfa();
+        let dfa: &mut Automaton = &mut guard;
         let strip = self.vocabulary.strips_leading_space();
         let start = dfa.start();
+        let states = dfa.len();
 
         // First pass: discover the states tokens reach, and their masks.
-        let mut walker = Walker::new(self, true);
+        let mut walker = Walker::new(dfa, &self.vocabulary, true);
         let initial = strip.then(|| walker.walk(start, true));
         if !strip {
             walker.discover(start);
@@ -212,7 +265,7 @@ impl TokenIndex {
         drop(walker);
 
         // Which states can still reach a match through tokens.
-        let mut can_finish = vec![false; dfa.len()];
+        let mut can_finish = vec![false; states];
         let mut reverse: HashMap<u32, Vec<u32>> = HashMap::new();
         for (state, result) in &walked {
             can_finish[*state as usize] |= dfa.is_accepting(*state);
@@ -248,7 +301,7 @@ impl TokenIndex {
         let (walked, initial) = if !stuck {
             (walked, initial)
         } else {
-            let mut walker = Walker::new(self, false);
+            let mut walker = Walker::new(dfa, &self.vocabulary, false);
             walker.ends_allowed = Some(&can_finish);
             let mut again = |state: u32, first: bool, result: WalkResult| {
                 if result.successors.iter().any(|&s| !can_finish[s as usize]) {
@@ -265,9 +318,12 @@ impl TokenIndex {
                 .collect();
             (walked, initial)
         };
+        // A complete DFA has no transition left to build, so no walk can have hit a limit.
+        debug_assert!(dfa.take_failure().is_none());
+        drop(guard);
         for (state, result) in walked {
             let allowed = self.intern(state, result)?;
-            let _ = self.allowed[state as usize].set(allowed);
+            let _ = self.allowed.cell(state as usize).set(allowed);
         }
         initial.map(|result| self.intern(start, result)).transpose()
     }
@@ -275,16 +331,17 @@ impl TokenIndex {
     /// The stored form of a walk's result at `state`: EOS added in accepting states, deduplicated.
     fn intern(&self, state: u32, result: WalkResult) -> Result<Allowed> {
         let mut mask = result.mask;
-        if self.dfa.is_accepting(state) {
+        if self.lock_dfa().is_accepting(state) {
             for &eos in self.vocabulary.eos_ids() {
                 mask.insert(eos);
             }
         }
+        let structure = self.structure_bytes();
         let mask = self
             .store
             .lock()
             .unwrap_or_else(|poison| poison.into_inner())
-            .intern(mask)?;
+            .intern(mask, structure)?;
         Ok(Allowed {
             mask,
             continues: result.allowed > 0,
@@ -293,16 +350,16 @@ impl TokenIndex {
 
     /// The allowed tokens at `state`, computed (one trie walk) on its first visit.
     fn allowed_at(&self, state: u32) -> Result<&Allowed> {
-        if let Some(known) = self.allowed[state as usize].get() {
+        if let Some(known) = self.allowed.get(state as usize) {
             return Ok(known);
         }
         if !self.lazy {
             // An eager index knows every state tokens reach; any other leads nowhere.
             return Ok(&self.empty);
         }
-        let result = Walker::new(self, false).walk(state, false);
+        let result = self.walk_at(state, false)?;
         let allowed = self.intern(state, result)?;
-        Ok(self.allowed[state as usize].get_or_init(|| allowed))
+        Ok(self.allowed.cell(state as usize).get_or_init(|| allowed))
     }
 
     /// The allowed tokens at `cursor`.
@@ -327,27 +384,74 @@ impl TokenIndex {
     /// Errors: [`Error::LimitExceeded`] (`max_index_bytes`) when all the masks do not fit; the masks
     /// computed so far stay.
     pub fn complete(&self) -> Result<()> {
-        for state in 0..self.dfa.len() as u32 {
-            self.allowed_at(state)?;
+        self.complete_within(usize::MAX, usize::MAX).map(|_| ())
+    }
+
+    /// [`TokenIndex::complete`] while the DFA has at most `max_states` states and the index at most
+    /// `max_bytes`; true when every mask is known. A lazy DFA gains the states the walks reach, so this
+    /// also determinizes the rest of it (not minimized: it may have more states than the minimal DFA).
+    pub(crate) fn complete_within(&self, max_states: usize, max_bytes: usize) -> Result<bool> {
+        let mut state = 0usize;
+        loop {
+            let len = self.lock_dfa().len();
+            if state >= len {
+                return Ok(true);
+            }
+            if len > max_states || self.index_bytes() > max_bytes {
+                return Ok(false);
+            }
+            self.allowed_at(state as u32)?;
+            state += 1;
         }
-        Ok(())
+    }
+
+    /// [`TokenIndex::complete`] leaving half of `max_dfa_states` and of `max_index_bytes` to the guides
+    /// (what the compile cache runs in the background: a lazy DFA completed up to its limits would leave
+    /// no room for a guide's next state). True when every mask is known.
+    pub(crate) fn complete_leaving_room(&self) -> Result<bool> {
+        let max_states = self.lock_dfa().max_len() / 2;
+        let max_bytes = self
+            .store
+            .lock()
+            .unwrap_or_else(|poison| poison.into_inner())
+            .limit
+            / 2;
+        self.complete_within(max_states, max_bytes)
+    }
+
+    /// Bytes held now (what [`IndexStats::index_bytes`] reports), without counting states.
+    fn index_bytes(&self) -> usize {
+        let structure = self.structure_bytes();
+        structure
+            + self
+                .store
+                .lock()
+                .unwrap_or_else(|poison| poison.into_inner())
+                .bytes
     }
 
     /// Sizes and build time (sizes so far, for a lazy index).
     pub fn stats(&self) -> IndexStats {
+        let (dfa_states, lazy_dfa) = {
+            let dfa = self.lock_dfa();
+            (dfa.len(), dfa.is_lazy())
+        };
+        let structure = self.structure_bytes();
         let store = self
             .store
             .lock()
             .unwrap_or_else(|poison| poison.into_inner());
         IndexStats {
             regex_bytes: self.regex_bytes,
-            dfa_states: self.dfa.len(),
-            index_states: self.allowed.iter().filter(|a| a.get().is_some()).count()
-                + usize::from(self.initial.is_some()),
+            dfa_states,
+            index_states: self.allowed.known() + usize::from(self.initial.is_some()),
             unique_masks: store.len,
-            index_bytes: store.bytes,
+            index_bytes: store.bytes + structure,
             build_ms: self.build_ms,
+            regex_ms: self.regex_ms,
+            automaton_ms: self.automaton_ms,
             lazy: self.lazy,
+            lazy_dfa,
         }
     }
 
@@ -358,20 +462,20 @@ impl TokenIndex {
 
     pub(crate) fn start(&self) -> Cursor {
         Cursor {
-            state: self.dfa.start(),
+            state: self.lock_dfa().start(),
             initial: self.initial.is_some(),
         }
     }
 
     #[inline]
     pub(crate) fn is_accepting(&self, cursor: Cursor) -> bool {
-        self.dfa.is_accepting(cursor.state)
+        self.lock_dfa().is_accepting(cursor.state)
     }
 
     /// The fewest bytes of text from `cursor` to a complete text.
     #[inline]
     pub(crate) fn distance(&self, cursor: Cursor) -> u32 {
-        self.distance[cursor.state as usize]
+        self.lock_dfa().distance(cursor.state)
     }
 
     /// The largest distance to a complete text over every state of the index.
@@ -384,16 +488,27 @@ impl TokenIndex {
     /// tokens are `mask`); cached per state (one pass over the state's allowed tokens the first time).
     pub(crate) fn max_next_distance(&self, cursor: Cursor, mask: &TokenMask) -> u32 {
         let compute = || {
+            let mut dfa = self.lock_dfa();
             mask.iter_ones()
                 .filter(|&t| !self.vocabulary.is_eos(t))
-                .map(|t| self.distance(self.step(cursor, t)))
+                .map(|t| self.distance_after(&mut dfa, cursor, t))
                 .max()
                 .unwrap_or(0)
         };
         if cursor.initial {
             return compute();
         }
-        *self.max_next_distance[cursor.state as usize].get_or_init(compute)
+        *self
+            .max_next_distance
+            .cell(cursor.state as usize)
+            .get_or_init(compute)
+    }
+
+    /// The fewest bytes to a complete text after the allowed, non-EOS `token` at `cursor` (`u32::MAX` if
+    /// it leads nowhere).
+    pub(crate) fn distance_after(&self, dfa: &mut Automaton, cursor: Cursor, token: u32) -> u32 {
+        let state = self.step_in(dfa, cursor, token).state;
+        dfa.distance(state)
     }
 
     /// The allowed tokens at `cursor` (whose mask is `mask`) after which a complete text is at most
@@ -412,7 +527,9 @@ impl TokenIndex {
         if cursor.initial {
             return None;
         }
-        let narrowing = self.narrowing[cursor.state as usize]
+        let narrowing = self
+            .narrowing
+            .cell(cursor.state as usize)
             .get_or_init(|| self.narrowing_of(cursor, mask))
             .as_ref()?;
         let fits = narrowing.within.partition_point(|(d, _)| *d <= after);
@@ -425,13 +542,15 @@ impl TokenIndex {
     fn narrowing_of(&self, cursor: Cursor, allowed: &TokenMask) -> Option<Narrowing> {
         let mut eos_only = TokenMask::new(allowed.len());
         let mut by_distance: Vec<(u32, u32)> = Vec::new();
+        let mut dfa = self.lock_dfa();
         for token in allowed.iter_ones() {
             if self.vocabulary.is_eos(token) {
                 eos_only.insert(token);
             } else {
-                by_distance.push((self.distance(self.step(cursor, token)), token));
+                by_distance.push((self.distance_after(&mut dfa, cursor, token), token));
             }
         }
+        drop(dfa);
         by_distance.sort_unstable();
         let distinct = by_distance.chunk_by(|a, b| a.0 == b.0).count();
         if distinct > MAX_NARROWING_MASKS {
@@ -463,14 +582,20 @@ impl TokenIndex {
             return;
         }
         let mut state = cursor.state;
+        let mut dfa = self.lock_dfa();
         // A forced run visits distinct states (a cycle of forced bytes could never reach a match, and such
         // states are trimmed), so it is shorter than the DFA; the bound only guards that reasoning.
-        for _ in 0..self.dfa.len() {
-            if self.dfa.is_accepting(state) {
+        for _ in 0..dfa.max_len() {
+            if dfa.is_accepting(state) {
                 return;
             }
             let mut only = None;
-            for (class, &next) in self.dfa.row(state).iter().enumerate() {
+            for class in 0..dfa.class_count() {
+                let next = dfa.next_class(state, class);
+                if dfa.take_failure().is_some() {
+                    // A limit hit: stop here (forcing less is always right).
+                    return;
+                }
                 if next != DEAD {
                     if only.is_some() {
                         return;
@@ -488,27 +613,60 @@ impl TokenIndex {
     }
 
     /// The cursor after the text of an allowed, non-EOS `token`.
+    ///
+    /// Errors: [`Error::LimitExceeded`] when building a DFA state on the way hits a limit (an allowed
+    /// token's states were built by the walk that allowed it, so this does not happen in practice).
+    pub(crate) fn step(&self, cursor: Cursor, token: u32) -> Result<Cursor> {
+        let mut dfa = self.lock_dfa();
+        let next = self.step_in(&mut dfa, cursor, token);
+        match dfa.take_failure() {
+            Some(error) => Err(error),
+            None => Ok(next),
+        }
+    }
+
+    /// [`TokenIndex::step`] in a locked DFA; a limit hit reads as [`DEAD`] (and stays recorded in it).
     #[inline]
-    pub(crate) fn step(&self, cursor: Cursor, token: u32) -> Cursor {
+    fn step_in(&self, dfa: &mut Automaton, cursor: Cursor, token: u32) -> Cursor {
         let bytes = self.vocabulary.token_bytes(token).unwrap_or_default();
         let bytes = match (cursor.initial, bytes.first()) {
             (true, Some(b' ')) => &bytes[1..],
             _ => bytes,
         };
         Cursor {
-            state: self.dfa.walk(cursor.state, bytes),
+            state: dfa.walk(cursor.state, bytes),
             initial: false,
         }
+    }
+
+    /// Per allowed token at `cursor`, whether a complete text is at most `after` bytes away after it (EOS
+    /// always kept): the token-by-token filter of [`super::Guide::mask_within`], under one lock.
+    pub(crate) fn filter_within(
+        &self,
+        cursor: Cursor,
+        mask: &TokenMask,
+        after: usize,
+        out: &mut TokenMask,
+    ) {
+        let mut dfa = self.lock_dfa();
+        for token in mask.iter_ones() {
+            let keep = self.vocabulary.is_eos(token)
+                || self.distance_after(&mut dfa, cursor, token) as usize <= after;
+            if keep {
+                out.insert(token);
+            }
+        }
+        let _ = dfa.take_failure();
     }
 }
 
 /// [`TokenIndex::class_byte`] of a byte class that holds more than one byte.
 const SEVERAL_BYTES: u16 = u16::MAX;
 
-/// Per byte class of `dfa`: the class's only byte, or [`SEVERAL_BYTES`].
-fn class_bytes(dfa: &ByteDfa) -> Vec<u16> {
+/// Per byte class of a DFA (`classes`: its byte → class map): the class's only byte, or
+/// [`SEVERAL_BYTES`].
+fn class_bytes(classes: &[u8; 256]) -> Vec<u16> {
     const NONE: u16 = u16::MAX - 1;
-    let classes = dfa.classes();
     let count = classes
         .iter()
         .map(|&c| usize::from(c) + 1)
@@ -561,7 +719,9 @@ impl MaskStore {
         }
     }
 
-    fn intern(&mut self, mask: TokenMask) -> Result<Arc<TokenMask>> {
+    /// The stored copy of `mask` (added if new, when the masks and `structure` bytes of the rest of the
+    /// index fit the limit).
+    fn intern(&mut self, mask: TokenMask, structure: usize) -> Result<Arc<TokenMask>> {
         let digest = mask
             .as_words()
             .iter()
@@ -576,8 +736,8 @@ impl MaskStore {
             return Ok(Arc::clone(found));
         }
         let bytes = self.bytes + mask.memory_bytes();
-        if bytes > self.limit {
-            return Err(index_limit(bytes, self.limit));
+        if bytes + structure > self.limit {
+            return Err(index_limit(bytes + structure, self.limit));
         }
         self.bytes = bytes;
         self.len += 1;
@@ -606,15 +766,13 @@ struct WalkResult {
 
 /// Walks the trie over a DFA, one state at a time, and (when discovering) queues the states it reaches.
 struct Walker<'a> {
-    dfa: &'a ByteDfa,
+    dfa: &'a mut Automaton,
     tries: &'a VocabularyTries,
     len: usize,
     stack: Vec<u32>,
     mark: Vec<u32>,
     epoch: u32,
     discovering: bool,
-    /// Per DFA state: 0 not yet known, 1 a string body, 2 not (shared by the index's walks).
-    loops: &'a [AtomicU8],
     /// When set, tokens may only end in these states.
     ends_allowed: Option<&'a [bool]>,
     seen: Vec<bool>,
@@ -623,20 +781,19 @@ struct Walker<'a> {
 }
 
 impl<'a> Walker<'a> {
-    /// A walker over `index`'s DFA; with `discovering`, it records each walk's successor states and queues
-    /// the new ones (two per-state tables: eager builds only).
-    fn new(index: &'a TokenIndex, discovering: bool) -> Self {
-        let tries = index.vocabulary.tries();
-        let states = if discovering { index.dfa.len() } else { 0 };
+    /// A walker over `dfa` and `vocabulary`'s tries; with `discovering`, it records each walk's successor
+    /// states and queues the new ones (two per-state tables: eager builds only, over a complete DFA).
+    fn new(dfa: &'a mut Automaton, vocabulary: &'a Vocabulary, discovering: bool) -> Self {
+        let tries = vocabulary.tries();
+        let states = if discovering { dfa.len() } else { 0 };
         Walker {
-            dfa: &index.dfa,
+            dfa,
             tries,
-            len: index.vocabulary.len(),
+            len: vocabulary.len(),
             stack: vec![DEAD; tries.full.max_depth + 1],
             mark: vec![0; states],
             epoch: 0,
             discovering,
-            loops: &index.string_loop,
             ends_allowed: None,
             seen: vec![false; states],
             queue: Vec::new(),
@@ -707,17 +864,9 @@ impl<'a> Walker<'a> {
         }
     }
 
-    /// Whether `state` is a string body (cached in the index).
+    /// Whether `state` is a string body (cached in the DFA).
     fn is_loop(&mut self, state: u32) -> bool {
-        let cell = &self.loops[state as usize];
-        match cell.load(Ordering::Relaxed) {
-            0 => {
-                let yes = self.dfa.is_string_loop(state);
-                cell.store(if yes { 1 } else { 2 }, Ordering::Relaxed);
-                yes
-            }
-            flag => flag == 1,
-        }
+        self.dfa.is_string_loop(state)
     }
 
     /// Walks `trie` from `state` (all of it when `from == 0`, else the subtree at node `from`, which must
@@ -738,7 +887,6 @@ impl<'a> Walker<'a> {
         let bulk = std::ptr::eq(trie, &tries.full) && !first && tries.plain_count > 0;
         let nodes = &trie.nodes;
         let sorted = &trie.sorted;
-        let classes = self.dfa.classes();
         self.stack[0] = state;
         let end = if from == 0 {
             nodes.len() - 1
@@ -752,7 +900,7 @@ impl<'a> Walker<'a> {
             let next = if first && node.depth == 1 && node.byte == b' ' {
                 parent
             } else {
-                self.dfa.row(parent)[classes[node.byte as usize] as usize]
+                self.dfa.next(parent, node.byte)
             };
             if next == DEAD {
                 i = node.skip as usize;

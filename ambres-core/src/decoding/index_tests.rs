@@ -202,12 +202,13 @@ fn refusals_are_typed() {
 fn identical_masks_are_shared_and_stats_add_up() {
     let v = Arc::new(Vocabulary::byte_level());
     let idx = index("[0-9]{6}", &v);
-    // A byte-complete vocabulary: lazy, only the start state's mask is known after the build.
+    // A byte-complete vocabulary: lazy, only the start state's mask is known after the build, and only
+    // the states its walk reached are determinized (start, after a digit).
     let stats = idx.stats();
-    assert!(stats.lazy);
+    assert!(stats.lazy && stats.lazy_dfa);
     assert_eq!(
         (stats.dfa_states, stats.index_states, stats.unique_masks),
-        (7, 1, 1)
+        (2, 1, 1)
     );
     let before = stats.index_bytes;
     // Walking two digits visits two more states, which share the start state's mask.
@@ -215,11 +216,16 @@ fn identical_masks_are_shared_and_stats_add_up() {
     guide.advance(u32::from(b'1')).unwrap();
     guide.advance(u32::from(b'2')).unwrap();
     let stats = idx.stats();
-    assert_eq!((stats.index_states, stats.unique_masks), (3, 1));
-    assert_eq!(stats.index_bytes, before);
+    assert_eq!(
+        (stats.dfa_states, stats.index_states, stats.unique_masks),
+        (4, 3, 1)
+    );
+    // No new mask: only the two new DFA states (their sets and rows) were added.
+    let mask_bytes = crate::decoding::TokenMask::new(v.len()).memory_bytes();
+    assert!(stats.index_bytes >= before && stats.index_bytes < before + 2 * mask_bytes + 512);
     idx.complete().unwrap();
     let stats = idx.stats();
-    assert_eq!(stats.index_states, 7);
+    assert_eq!((stats.dfa_states, stats.index_states), (7, 7));
     // Six states allow the digits, the last only EOS.
     assert_eq!(stats.unique_masks, 2);
     assert_eq!(stats.regex_bytes, 8);
@@ -510,6 +516,8 @@ fn regex_strategy() -> impl Strategy<Value = String> {
         Just(r#"[^"\\\x00-\x1F]"#.to_string()),
         Just(r#"""#.to_string()),
         Just(r"\\".to_string()),
+        // Matches nothing: whatever leads only into it is dead.
+        Just("[a&&b]".to_string()),
     ];
     leaf.prop_recursive(4, 24, 3, |inner| {
         prop_oneof![
@@ -627,4 +635,183 @@ proptest! {
             guide.advance(*choice.get(&text)).unwrap();
         }
     }
+}
+
+/// A vocabulary with a token for every single byte (so masks are computed on first visit) plus `extra`
+/// multi-byte tokens, EOS last.
+fn byte_complete(extra: Vec<Vec<u8>>) -> Arc<Vocabulary> {
+    let mut list: Vec<Option<Vec<u8>>> = (0..=255u8).map(|b| Some(vec![b])).collect();
+    list.extend(extra.into_iter().map(Some));
+    list.push(None);
+    let eos = list.len() as u32 - 1;
+    Arc::new(Vocabulary::new(list, vec![eos]).unwrap())
+}
+
+/// The same constraint indexed over a lazily determinized DFA and over the complete minimal one; both
+/// built, or both refused.
+fn lazy_and_complete(
+    constraint: &Constraint,
+    v: &Arc<Vocabulary>,
+) -> Option<(Arc<TokenIndex>, Arc<TokenIndex>)> {
+    let options = CompileOptions::default();
+    let lazy = TokenIndex::build_with(constraint, v, &options, true);
+    let complete = TokenIndex::build_with(constraint, v, &options, false);
+    assert_eq!(lazy.is_ok(), complete.is_ok(), "{constraint:?}");
+    let (lazy, complete) = (lazy.ok()?, complete.ok()?);
+    assert!(lazy.stats().lazy_dfa && !complete.stats().lazy_dfa);
+    Some((Arc::new(lazy), Arc::new(complete)))
+}
+
+/// Walks both guides along the tokens `choices` pick, checking at every step that the masks, accepting
+/// flags, distances, forced text and budget masks agree.
+fn assert_same_walk(
+    lazy: &Arc<TokenIndex>,
+    complete: &Arc<TokenIndex>,
+    choices: &[(prop::sample::Index, usize)],
+) -> Result<(), TestCaseError> {
+    let (mut a, mut b) = (
+        Guide::new(Arc::clone(lazy)),
+        Guide::new(Arc::clone(complete)),
+    );
+    let (mut sa, mut sb) = (
+        crate::decoding::TokenMask::new(0),
+        crate::decoding::TokenMask::new(0),
+    );
+    let v = Arc::clone(lazy.vocabulary());
+    for (choice, remaining) in choices {
+        let mask = allowed(&a);
+        prop_assert_eq!(&mask, &allowed(&b));
+        prop_assert_eq!(a.is_accepting(), b.is_accepting());
+        prop_assert_eq!(a.is_finished(), b.is_finished());
+        prop_assert_eq!(a.bytes_to_finish(), b.bytes_to_finish());
+        prop_assert_eq!(a.forced(), b.forced());
+        let within_a: Vec<u32> = a.mask_within(*remaining, &mut sa).iter_ones().collect();
+        let within_b: Vec<u32> = b.mask_within(*remaining, &mut sb).iter_ones().collect();
+        prop_assert_eq!(within_a, within_b, "remaining {}", remaining);
+        let text: Vec<u32> = mask.into_iter().filter(|&t| !v.is_eos(t)).collect();
+        if text.is_empty() {
+            break;
+        }
+        let token = *choice.get(&text);
+        a.advance(token).unwrap();
+        b.advance(token).unwrap();
+    }
+    Ok(())
+}
+
+/// Small JSON Schemas over the keywords the compiler enforces: objects, strings with bounds and enums,
+/// integers with ranges, arrays, `anyOf`.
+fn schema_strategy() -> impl Strategy<Value = serde_json::Value> {
+    use serde_json::json;
+    let leaf = prop_oneof![
+        (0usize..3, 0usize..6).prop_map(|(lo, extra)| json!({
+            "type": "string", "minLength": lo, "maxLength": lo + extra
+        })),
+        Just(json!({"type": "string"})),
+        (-20i64..20, 0i64..300)
+            .prop_map(|(lo, span)| json!({"type": "integer", "minimum": lo, "maximum": lo + span})),
+        Just(json!({"type": "boolean"})),
+        Just(json!({"enum": ["a", "ab", "b\"c", 1, null]})),
+        Just(json!({"type": "number"})),
+    ];
+    leaf.prop_recursive(3, 12, 3, |inner| {
+        prop_oneof![
+            (inner.clone(), inner.clone(), any::<bool>()).prop_map(|(a, b, both)| {
+                let required = if both {
+                    json!(["a", "b"])
+                } else {
+                    json!(["a"])
+                };
+                json!({
+                    "type": "object",
+                    "properties": {"a": a, "b": b},
+                    "required": required,
+                    "additionalProperties": false
+                })
+            }),
+            (inner.clone(), 0usize..3)
+                .prop_map(|(items, max)| json!({"type": "array", "items": items, "maxItems": max})),
+            (inner.clone(), inner).prop_map(|(a, b)| json!({"anyOf": [a, b]})),
+        ]
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig {
+        cases: 120,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x1a2e),
+        ..ProptestConfig::default()
+    })]
+
+    /// Over a byte-complete vocabulary with random extra tokens, the lazily determinized DFA gives the
+    /// same masks, accepting flags, distances, forced text and budget masks as the complete minimal DFA.
+    #[test]
+    fn lazy_dfa_masks_equal_the_complete_dfa_masks_on_regexes(
+        pattern in regex_strategy(),
+        tokens in prop::collection::vec(token_strategy(), 0..12),
+        choices in prop::collection::vec((any::<prop::sample::Index>(), 0usize..12), 16),
+    ) {
+        let v = byte_complete(tokens);
+        if let Some((lazy, complete)) = lazy_and_complete(&Constraint::Regex(pattern), &v) {
+            assert_same_walk(&lazy, &complete, &choices)?;
+        }
+    }
+
+    /// The same on random JSON Schemas, with JSON-ish extra tokens.
+    #[test]
+    fn lazy_dfa_masks_equal_the_complete_dfa_masks_on_schemas(
+        schema in schema_strategy(),
+        tokens in prop::collection::vec(
+            prop::sample::select(vec![
+                "{\"", "\":", "\",\"", "\"}", "true", "null", "12", "-1", "ab", "\\\"", "é", "[\"", "],",
+                "a\"", ":{", "}}",
+            ]),
+            0..12,
+        ),
+        choices in prop::collection::vec((any::<prop::sample::Index>(), 0usize..40), 40),
+    ) {
+        let v = byte_complete(tokens.into_iter().map(|t| t.as_bytes().to_vec()).collect());
+        if let Some((lazy, complete)) = lazy_and_complete(&Constraint::JsonSchema(schema), &v) {
+            assert_same_walk(&lazy, &complete, &choices)?;
+        }
+    }
+}
+
+#[test]
+fn a_lazy_dfa_builds_only_what_is_visited_and_reports_its_limit() {
+    let v = Arc::new(Vocabulary::byte_level());
+    let constraint = Constraint::Regex("[a-z]{0,200}".into());
+    let idx = Arc::new(TokenIndex::build(&constraint, &v, &CompileOptions::default()).unwrap());
+    let stats = idx.stats();
+    assert!(stats.lazy && stats.lazy_dfa);
+    assert!(stats.dfa_states < 5, "{stats:?}");
+    let mut guide = Guide::new(Arc::clone(&idx));
+    for _ in 0..10 {
+        guide.advance(u32::from(b'q')).unwrap();
+    }
+    assert!(idx.stats().dfa_states < 15);
+    // Past `max_dfa_states`, advance is a typed error and the guide stays where it was.
+    let options = CompileOptions::default().with_max_dfa_states(8);
+    let idx = Arc::new(TokenIndex::build(&constraint, &v, &options).unwrap());
+    let mut guide = Guide::new(Arc::clone(&idx));
+    let mut failed = None;
+    for step in 0..20 {
+        if let Err(e) = guide.advance(u32::from(b'q')) {
+            failed = Some((step, e));
+            break;
+        }
+    }
+    let (step, error) = failed.expect("the state limit is reached");
+    assert!(
+        matches!(
+            error,
+            Error::LimitExceeded {
+                limit: "max_dfa_states",
+                ..
+            }
+        ),
+        "{error:?}"
+    );
+    assert!(step > 2 && guide.allows(u32::from(b'q')), "step {step}");
+    assert!(idx.complete().is_err());
 }

@@ -30,6 +30,7 @@
 //! Every stage is bounded by a [`CompileOptions`] limit with a documented default; going over one is
 //! [`Error::LimitExceeded`] naming it.
 
+mod automaton;
 mod cache;
 mod dfa;
 mod guide;
@@ -37,6 +38,7 @@ mod index;
 pub mod json_schema;
 mod mask;
 mod sampling;
+mod states;
 mod trie;
 pub mod vocabulary;
 
@@ -90,8 +92,8 @@ pub enum Whitespace {
 /// | `max_regex_bytes` | 1 MiB | length of the regex a constraint compiles to |
 /// | `max_nfa_bytes` | 64 MiB | the Thompson NFA built from the regex |
 /// | `max_determinize_bytes` | 256 MiB | working memory while determinizing |
-/// | `max_dfa_bytes` | 256 MiB | the dense DFA |
-/// | `max_dfa_states` | 100,000 | live states of the minimal DFA (the dense DFA before it is bounded by `max_dfa_bytes`) |
+/// | `max_dfa_bytes` | 256 MiB | the dense DFA; a lazily built DFA's table and state sets |
+/// | `max_dfa_states` | 100,000 | live states of the minimal DFA (the dense DFA before it is bounded by `max_dfa_bytes`); of a lazily built DFA, the states built so far |
 /// | `max_index_bytes` | 256 MiB | the token index (masks, DFA table, state maps), checked as masks are added |
 #[derive(Clone, Debug, PartialEq)]
 #[non_exhaustive]

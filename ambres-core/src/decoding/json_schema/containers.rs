@@ -3,7 +3,8 @@
 use super::compile::Compiler;
 use super::keywords::unsupported;
 use super::literal;
-use super::normalize::{Norm, TypeSet};
+use super::normalize::{Conj, Norm, TypeSet};
+use super::pattern;
 use super::strings;
 
 /// Most distinct elements a `uniqueItems` array may draw from (its regex lists every sequence of distinct
@@ -23,41 +24,25 @@ impl<'a> Compiler<'a> {
 
     /// Objects: listed properties in order (optional ones may be absent), required ones not listed after
     /// them, then any extra keys.
+    ///
+    /// `patternProperties` (a documented narrowing): a listed or required name that matches a key pattern
+    /// must also satisfy that pattern's schema (a name that is not plain ASCII, where ECMA-262 and Unicode
+    /// readings of a pattern may differ, is taken to match every pattern); an extra key's value must
+    /// satisfy every pattern's schema and `additionalProperties`, or, for a key matching one of the
+    /// patterns that no listed name can match, every pattern's schema alone.
     pub(super) fn compile_object(&mut self, norm: &Norm<'a>) -> Result<Option<String>> {
+        if let Some(at) = norm
+            .pattern_props
+            .as_ref()
+            .and_then(|p| p.conflict.as_ref())
+        {
+            return Err(unsupported("patternProperties", at));
+        }
+        let Some((members, extra)) = self.object_members(norm)? else {
+            return Ok(None);
+        };
         let ws = self.ws.clone();
         let sep = format!("{ws},{ws}");
-        let member = |key: &str, value: &str| format!("{key}{ws}:{ws}{value}");
-        // (member regex, required)
-        let mut members: Vec<(String, bool)> = Vec::new();
-        let mut names: Vec<&str> = Vec::new();
-        for (name, conj) in &norm.props {
-            names.push(name);
-            let required = norm.required.contains(name);
-            match self.compile_conj(conj)? {
-                Some(value) => members.push((member(&strings::key(name), &value), required)),
-                None if required => return Ok(None),
-                None => {}
-            }
-        }
-        let mut additional: Option<Option<String>> = None;
-        for name in &norm.required {
-            if names.contains(name) {
-                continue;
-            }
-            names.push(name);
-            if additional.is_none() {
-                additional = Some(self.additional_values(norm)?);
-            }
-            match additional.as_ref().and_then(Option::as_ref) {
-                Some(value) => members.push((member(&strings::key(name), value), true)),
-                None => return Ok(None),
-            }
-        }
-        let additional = match additional {
-            Some(done) => done,
-            None => self.additional_values(norm)?,
-        };
-        let extra = additional.map(|value| member(&strings::key_not_in(&names), &value));
 
         let lo = norm.min_properties;
         let hi = norm.max_properties;
@@ -115,6 +100,149 @@ impl<'a> Compiler<'a> {
             }
         }
         self.sized(format!(r"\{{{ws}{body}{ws}\}}")).map(Some)
+    }
+
+    /// The member regexes of an object (each with whether it is required) and the regex of one extra
+    /// member; `None` when a required member has no valid value. Out of line: [`Compiler::compile_object`]
+    /// recurses once per nesting level, so its frame stays small.
+    #[inline(never)]
+    #[allow(clippy::type_complexity)]
+    fn object_members(
+        &mut self,
+        norm: &Norm<'a>,
+    ) -> Result<Option<(Vec<(String, bool)>, Option<String>)>> {
+        let keys = self.key_patterns(norm)?;
+        let ws = self.ws.clone();
+        let member = |key: &str, value: &str| format!("{key}{ws}:{ws}{value}");
+        // (member regex, required)
+        let mut members: Vec<(String, bool)> = Vec::new();
+        let mut names: Vec<&str> = Vec::new();
+        // Per key pattern: whether some name may match it (then its keys could repeat that name).
+        let mut named = vec![false; keys.regexes.len()];
+        for (name, conj) in &norm.props {
+            names.push(name);
+            let required = norm.required.contains(name);
+            let conj = keys.extend_for(name, conj.clone(), &mut named);
+            match self.compile_conj(&conj)? {
+                Some(value) => members.push((member(&strings::key(name), &value), required)),
+                None if required => return Ok(None),
+                None => {}
+            }
+        }
+        for name in &norm.required {
+            if names.contains(name) {
+                continue;
+            }
+            names.push(name);
+            match self.unlisted_required(norm, &keys, name, &mut named)? {
+                Some(value) => members.push((member(&strings::key(name), &value), true)),
+                None => return Ok(None),
+            }
+        }
+        let extra = self.extra_members(norm, &keys, &names, &named)?;
+        Ok(Some((members, extra)))
+    }
+
+    /// The value regex of a required key not listed in `properties` (`None`: no value fits): the schemas
+    /// of the patterns it may match, else `additionalProperties`. Out of line: [`Compiler::compile_object`]
+    /// recurses once per nesting level, so its frame stays small.
+    #[inline(never)]
+    fn unlisted_required(
+        &mut self,
+        norm: &Norm<'a>,
+        keys: &KeyPatterns<'a>,
+        name: &str,
+        named: &mut [bool],
+    ) -> Result<Option<String>> {
+        if keys.is_empty() {
+            return self.additional_values(norm);
+        }
+        // A key matching a pattern is not an additional property.
+        if keys.matching(name).next().is_some() {
+            let conj = keys.extend_for(name, Vec::new(), named);
+            return self.compile_conj(&conj);
+        }
+        match &norm.additional {
+            None if self.options.forbid_unlisted_properties => Ok(None),
+            additional => self.compile_conj(&additional.clone().unwrap_or_default()),
+        }
+    }
+
+    /// The regex of one extra member (`None`: no extra keys): a key that is none of `names` with a value of
+    /// `additionalProperties` and every pattern's schema, or a key matching a pattern no name may match
+    /// (`named`) with a value of every pattern's schema.
+    #[inline(never)]
+    fn extra_members(
+        &mut self,
+        norm: &Norm<'a>,
+        keys: &KeyPatterns<'a>,
+        names: &[&str],
+        named: &[bool],
+    ) -> Result<Option<String>> {
+        let ws = self.ws.clone();
+        let member = |key: &str, value: &str| format!("{key}{ws}:{ws}{value}");
+        if keys.is_empty() {
+            return Ok(self
+                .additional_values(norm)?
+                .map(|value| member(&strings::key_not_in(names), &value)));
+        }
+        let mut alts = Vec::new();
+        let every: Conj<'a> = keys.schemas.clone();
+        let unlisted = match &norm.additional {
+            None if self.options.forbid_unlisted_properties => None,
+            None => self.compile_conj(&every)?,
+            Some(additional) => {
+                let mut conj = every.clone();
+                conj.extend(additional.iter().cloned());
+                self.compile_conj(&conj)?
+            }
+        };
+        if let Some(value) = unlisted {
+            alts.push(member(&strings::key_not_in(names), &value));
+        }
+        if let Some(value) = self.compile_conj(&every)? {
+            for ((key, _), _) in keys.regexes.iter().zip(named).filter(|(_, n)| !**n) {
+                alts.push(member(key, &value));
+            }
+        }
+        Ok(match alts.len() {
+            0 => None,
+            1 => alts.pop(),
+            _ => Some(self.sized(format!("(?:{})", alts.join("|")))?),
+        })
+    }
+
+    /// The key patterns of `patternProperties`, translated.
+    fn key_patterns(&mut self, norm: &Norm<'a>) -> Result<KeyPatterns<'a>> {
+        let mut keys = KeyPatterns {
+            regexes: Vec::new(),
+            schemas: Vec::new(),
+        };
+        let Some(props) = norm.pattern_props.as_deref() else {
+            return Ok(keys);
+        };
+        for (source, schema) in &props.list {
+            let translated = pattern::translate(source, &props.at).map_err(|e| match e {
+                crate::Error::UnsupportedSchemaKeyword { .. } => {
+                    unsupported("patternProperties", &schema.pointer)
+                }
+                other => other,
+            })?;
+            // A pattern no string matches has no keys, so its schema binds nothing.
+            let Some(content) = translated.content else {
+                continue;
+            };
+            keys.schemas.push(schema.clone());
+            let key = format!("\"{content}\"");
+            let checker =
+                regex_automata::meta::Regex::new(&format!("^(?:{key})$")).map_err(|e| {
+                    crate::Error::InvalidRegex {
+                        reason: e.to_string(),
+                    }
+                })?;
+            keys.regexes.push((key, checker));
+        }
+        Ok(keys)
     }
 
     /// The members of an object in order (`members`: a member regex and whether it is required; then any
@@ -370,5 +498,41 @@ impl<'a> Compiler<'a> {
             acc = self.sized(acc)?;
         }
         self.sized(format!(r"\[{ws}{acc}{ws}\]")).map(Some)
+    }
+}
+
+/// The translated key patterns of one object's `patternProperties`.
+struct KeyPatterns<'a> {
+    /// Per pattern: the regex of the quoted keys it matches (a narrowing where ECMA-262 and Unicode
+    /// readings differ: exact on plain ASCII), and a checker of that regex.
+    regexes: Vec<(String, regex_automata::meta::Regex)>,
+    /// Per pattern: its value schema.
+    schemas: Vec<super::normalize::SRef<'a>>,
+}
+
+impl<'a> KeyPatterns<'a> {
+    fn is_empty(&self) -> bool {
+        self.regexes.is_empty()
+    }
+
+    /// The patterns `name` may match: those whose translation matches it, or all of them for a name that
+    /// is not plain printable ASCII (there the translation may leave out matches).
+    fn matching(&self, name: &str) -> impl Iterator<Item = usize> + '_ {
+        let decided = name.bytes().all(|b| (0x20..0x7f).contains(&b));
+        let quoted = serde_json::Value::String(name.to_string()).to_string();
+        self.regexes
+            .iter()
+            .enumerate()
+            .filter(move |(_, (_, checker))| !decided || checker.is_match(&quoted))
+            .map(|(i, _)| i)
+    }
+
+    /// `conj` with the schemas of the patterns `name` may match, marking those patterns in `named`.
+    fn extend_for(&self, name: &str, mut conj: Conj<'a>, named: &mut [bool]) -> Conj<'a> {
+        for i in self.matching(name) {
+            named[i] = true;
+            conj.push(self.schemas[i].clone());
+        }
+        conj
     }
 }

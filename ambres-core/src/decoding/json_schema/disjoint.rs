@@ -84,6 +84,8 @@ impl<'a> Compiler<'a> {
             }
         }
         let closed = match &norm.additional {
+            // Keys matching a pattern are allowed whatever `additionalProperties` says.
+            _ if norm.pattern_props.is_some() => false,
             None if self.options.forbid_unlisted_properties => true,
             None => false,
             Some(conj) => {

@@ -40,7 +40,6 @@ const UNSUPPORTED: &[&str] = &[
     "if",
     "then",
     "else",
-    "patternProperties",
     "contains",
     "propertyNames",
     "dependentRequired",
@@ -85,6 +84,7 @@ pub(super) fn classify(
         | "properties"
         | "required"
         | "additionalProperties"
+        | "patternProperties"
         | "items"
         | "prefixItems"
         | "minItems"
@@ -115,7 +115,7 @@ pub(super) fn classify(
         {
             Ignored
         }
-        "patternProperties" | "dependentRequired" | "dependentSchemas" | "dependencies"
+        "dependentRequired" | "dependentSchemas" | "dependencies"
             if value.as_object().is_some_and(|m| m.is_empty()) =>
         {
             Ignored

@@ -125,6 +125,19 @@ pub(super) struct Bound<'a> {
     pub pointer: String,
 }
 
+/// The `patternProperties` of a schema (merged ones concatenated).
+#[derive(Clone, Debug)]
+pub(super) struct PatternProps<'a> {
+    /// Each ECMA-262 key pattern with its value schema.
+    pub list: Vec<(&'a str, SRef<'a>)>,
+    /// The pointer of the (first) `patternProperties` keyword.
+    pub at: String,
+    /// Set when `patternProperties` of one schema met `properties` or `additionalProperties` of another
+    /// in an `allOf`/`$ref` merge (which keys each `additionalProperties` covers is then lost): the
+    /// pointer of that `patternProperties`, refused when the object is compiled.
+    pub conflict: Option<String>,
+}
+
 /// A conjunction of subschemas (empty: anything).
 pub(super) type Conj<'a> = Vec<SRef<'a>>;
 
@@ -160,6 +173,8 @@ pub(super) struct Norm<'a> {
     pub max_properties: Option<u64>,
     /// `None`: no `additionalProperties` keyword.
     pub additional: Option<Conj<'a>>,
+    /// `patternProperties`, when present (boxed: a `Norm` sits on the stack at every nesting level).
+    pub pattern_props: Option<Box<PatternProps<'a>>>,
     /// Groups of `anyOf`/`oneOf` branches; one branch of each must hold.
     pub any_of: Vec<Vec<SRef<'a>>>,
     /// A `$ref` was cut off at the recursion limit.
@@ -190,6 +205,7 @@ impl<'a> Norm<'a> {
             min_properties_at: String::new(),
             max_properties: None,
             additional: None,
+            pattern_props: None,
             any_of: Vec::new(),
             pruned: false,
         }
@@ -244,6 +260,7 @@ impl<'a> Norm<'a> {
             !self.props.is_empty()
                 || !self.required.is_empty()
                 || self.additional.is_some()
+                || self.pattern_props.is_some()
                 || self.min_properties > 0
                 || self.max_properties.is_some()
                 || forbid_unlisted
@@ -283,8 +300,38 @@ impl<'a> Norm<'a> {
         }
     }
 
+    /// The `patternProperties` of `self` and `other` merged: a conflict where one's patterns meet the
+    /// other's `properties` or `additionalProperties`.
+    fn merged_pattern_props(&self, other: &Norm<'a>) -> Option<Box<PatternProps<'a>>> {
+        let (a, b) = (
+            self.pattern_props.as_deref(),
+            other.pattern_props.as_deref(),
+        );
+        let first = a.or(b)?;
+        let meets = |p: Option<&PatternProps<'a>>, n: &Norm<'a>| {
+            p.filter(|_| !n.props.is_empty() || n.additional.is_some())
+                .map(|p| p.at.clone())
+        };
+        let conflict = a
+            .and_then(|p| p.conflict.clone())
+            .or_else(|| b.and_then(|p| p.conflict.clone()))
+            .or_else(|| meets(a, other))
+            .or_else(|| meets(b, self));
+        let list = a
+            .into_iter()
+            .chain(b)
+            .flat_map(|p| p.list.iter().cloned())
+            .collect();
+        Some(Box::new(PatternProps {
+            list,
+            at: first.at.clone(),
+            conflict,
+        }))
+    }
+
     /// Both `self` and `other` (allOf).
     pub fn merge(self, other: Norm<'a>) -> Norm<'a> {
+        let pattern_props = self.merged_pattern_props(&other);
         let values = match (self.values.clone(), other.values.clone()) {
             (None, v) | (v, None) => v,
             (Some(a), Some(b)) => Some(
@@ -366,10 +413,29 @@ impl<'a> Norm<'a> {
             min_properties: self.min_properties.max(other.min_properties),
             max_properties: min_option(self.max_properties, other.max_properties),
             additional,
+            pattern_props,
             any_of,
             pruned: self.pruned || other.pruned,
         }
     }
+}
+
+/// The `patternProperties` keyword `value` (at pointer `at`) of schema `s`. Out of line: normalizing
+/// recurses once per nesting level, so its frame stays small.
+#[inline(never)]
+fn pattern_props<'a>(s: &SRef<'a>, value: &'a Value, at: String) -> Result<Box<PatternProps<'a>>> {
+    let members = value
+        .as_object()
+        .ok_or_else(|| invalid(&at, "expected an object"))?;
+    let list = members
+        .iter()
+        .map(|(pattern, sub)| (pattern.as_str(), s.child(sub, push_pointer(&at, pattern))))
+        .collect();
+    Ok(Box::new(PatternProps {
+        list,
+        at,
+        conflict: None,
+    }))
 }
 
 fn min_option(a: Option<u64>, b: Option<u64>) -> Option<u64> {
@@ -472,6 +538,7 @@ impl<'a> Compiler<'a> {
                     }
                 }
                 "additionalProperties" => n.additional = Some(vec![s.child(value, at(key))]),
+                "patternProperties" => n.pattern_props = Some(pattern_props(&s, value, at(key))?),
                 // Draft-04 to 07 tuples: an array `items` is `prefixItems`, `additionalItems` the rest.
                 "items" if value.is_array() => {
                     n.prefix = tuple(&s, value, &at(key))?;

@@ -415,7 +415,6 @@ fn the_ambres_schemas_compile() {
 fn refuses_keywords_that_change_validity() {
     for (keyword, value) in [
         ("uniqueItems", json!(true)),
-        ("patternProperties", json!({"^a": {}})),
         ("not", json!({})),
         ("multipleOf", json!(3)),
         ("contains", json!({})),
@@ -967,4 +966,98 @@ fn unique_items_over_small_domains_are_exact() {
         unsupported_at(schema, "uniqueItems", "");
     }
     invalid_at(json!({"uniqueItems": 1}), "/uniqueItems");
+}
+
+/// Every object of up to two distinct keys from a small set (ASCII and not, matching the patterns or not)
+/// with values from a small set, checked against the `jsonschema` oracle: never an invalid one accepted,
+/// and each of `must_accept` accepted.
+fn check_pattern_properties(schema: serde_json::Value, must_accept: &[&str]) {
+    let check = checker(schema.clone());
+    let oracle = jsonschema::validator_for(&schema).unwrap();
+    let keys = ["a", "b", "xa", "x-", "x-1", "é", "xé"];
+    let values = ["1", "-2", r#""s""#, "null"];
+    let mut texts: Vec<String> = vec!["{}".into()];
+    for k1 in keys {
+        for v1 in values {
+            texts.push(format!("{{\"{k1}\":{v1}}}"));
+            for k2 in keys.iter().filter(|k| **k != k1) {
+                for v2 in values {
+                    texts.push(format!("{{\"{k1}\":{v1},\"{k2}\":{v2}}}"));
+                }
+            }
+        }
+    }
+    let mut accepted = 0;
+    for text in &texts {
+        let ours = check(text);
+        let valid = oracle.is_valid(&serde_json::from_str(text).unwrap());
+        assert!(!ours || valid, "{schema} accepts the invalid {text}");
+        accepted += usize::from(ours);
+    }
+    for text in must_accept {
+        assert!(
+            oracle.is_valid(&serde_json::from_str(text).unwrap()),
+            "{text}"
+        );
+        assert!(check(text), "{schema} rejects the valid {text}");
+    }
+    assert!(accepted >= must_accept.len(), "{schema}");
+}
+
+#[test]
+fn pattern_properties_never_accept_an_invalid_object() {
+    // Only pattern keys: each value must satisfy its pattern's schema.
+    check_pattern_properties(
+        json!({"type": "object", "patternProperties": {"^x-": {"type": "integer"}}, "additionalProperties": false}),
+        &["{}", r#"{"x-":1}"#, r#"{"x-":1,"x-1":-2}"#],
+    );
+    // Listed properties first; keys matching the pattern (but no listed name) take its schema, other
+    // extra keys both schemas.
+    check_pattern_properties(
+        json!({"type": "object", "properties": {"a": {"type": "integer"}}, "patternProperties": {"^x": {"type": "string"}}}),
+        &[
+            r#"{"a":1}"#,
+            r#"{"a":1,"xa":"s"}"#,
+            r#"{"x-":"s","xé":"s"}"#,
+        ],
+    );
+    // A listed name matching the pattern must satisfy both; additional keys the extra schema and the
+    // pattern's.
+    check_pattern_properties(
+        json!({
+            "properties": {"xa": {"type": ["string", "integer"]}},
+            "patternProperties": {"^x": {"type": "string"}},
+            "additionalProperties": {"type": ["null", "string"]}
+        }),
+        &[r#"{"xa":"s"}"#, r#"{"xa":"s","b":"s"}"#],
+    );
+    // Two patterns: extra keys satisfy both schemas.
+    check_pattern_properties(
+        json!({"patternProperties": {"^x": {"type": "integer"}, "a$": {"minimum": 0}}, "additionalProperties": false}),
+        &[r#"{"xa":1}"#, r#"{"x-":1}"#],
+    );
+    // A required name that matches a pattern takes the pattern's schema, not `additionalProperties`.
+    check_pattern_properties(
+        json!({"required": ["x-1"], "patternProperties": {"^x-": {"type": "integer"}}, "additionalProperties": false}),
+        &[r#"{"x-1":1}"#],
+    );
+    // A listed name that is not plain ASCII is taken to match every pattern.
+    check_pattern_properties(
+        json!({"properties": {"é": {}}, "patternProperties": {"\\w": {"type": "integer"}}, "additionalProperties": {"type": "null"}}),
+        &[r#"{"é":1}"#],
+    );
+}
+
+#[test]
+fn pattern_properties_merged_with_other_object_keywords_are_refused() {
+    unsupported_at(
+        json!({"allOf": [{"patternProperties": {"^x": {}}}, {"properties": {"a": {}}}]}),
+        "patternProperties",
+        "/allOf/0/patternProperties",
+    );
+    unsupported_at(
+        json!({"patternProperties": {"(?=x)": {}}}),
+        "patternProperties",
+        "/patternProperties/(?=x)",
+    );
 }
