@@ -14,6 +14,8 @@ the *layout* of the transformers.js / optimum exports and small seeded weights:
                                   (two attention layers with a causal mask, learned positions, tanh MLPs)
   bad/embed-dim.onnx              an embed_tokens giving 6-wide embeddings (the decoder takes 8)
   bad/past-rank.onnx              a decoder whose past_key_values.0.key has rank 3
+  bad/vision-mask.onnx            a vision encoder with a second input, pixel_attention_mask (as SmolVLM's)
+  bad/vision-5d.onnx              a vision encoder taking pixel_values [b,n,3,H,W] (SmolVLM's image tiles)
   config.json, tokenizer_config.json (a Mistral-style [INST] template), preprocessor_config.json, and
   tokenizer.json: the Mistral tokenizer fixture (SentencePiece-style BPE, byte fallback, 32,000 tokens) with
   an added special token `<image>` (id 32000), as LLaVA-1.5 adds one to its Llama tokenizer: V = 32,001.
@@ -27,7 +29,9 @@ tokenized with Python `tokenizers`) and the greedy tokens of a plain loop with P
 prompt in one decoder run with an empty past, then one token per run with the presents as the next past;
 argmax with ties to the lowest id; the smallest top-two margin seen is recorded (the seed is chosen so
 that it is far above float noise). Images: `image.png` (32x32, the encoder's size, so no resizing), scaled
-by 1/255 and normalised with mean 0.5 and std 0.5.
+by 1/255 and normalised with CLIP's mean and std (different numbers, per channel, so that a preprocessing
+that swaps them or mixes channels gives other features and other tokens); `reference.json` also holds the
+image's features as Python computes them.
 
 Usage: make_tiny_onnx_vlm.py OUT_DIR TOKENIZER_JSON [--seed N]
 """
@@ -62,6 +66,9 @@ CHAT_TEMPLATE = (
     "{% endfor %}"
 )
 STEPS = 24
+# CLIP's image mean and std (as LLaVA's preprocessor config has them).
+MEAN = [0.48145466, 0.4578275, 0.40821073]
+STD = [0.26862954, 0.26130258, 0.27577711]
 
 
 def const(name, array):
@@ -197,6 +204,24 @@ def decoder(rng, vocab, past_rank=4):
     return helper.make_graph(nodes, "decoder_model_merged", inputs, outputs, init)
 
 
+def bad_vision(tiles):
+    """A vision encoder that this backend refuses, with SmolVLM-style inputs: pixel_values with an axis of
+    image tiles [b,n,3,H,W] (`tiles`), or a second input pixel_attention_mask."""
+    graph = vision_encoder(np.random.default_rng(3))
+    if tiles:
+        graph.input[0].CopyFrom(
+            helper.make_tensor_value_info("pixel_values", TensorProto.FLOAT, ["batch", "images", 3, SIDE, SIDE])
+        )
+        graph.initializer.append(const("tile_shape", np.array([-1, 3, SIDE, SIDE], dtype=np.int64)))
+        graph.node[0].input[0] = "tiles"
+        graph.node.insert(0, helper.make_node("Reshape", ["pixel_values", "tile_shape"], ["tiles"]))
+    else:
+        graph.input.append(
+            helper.make_tensor_value_info("pixel_attention_mask", TensorProto.BOOL, ["batch", SIDE, SIDE])
+        )
+    return graph
+
+
 def write_png(path, pixels):
     """A minimal RGB8 PNG writer (no Pillow in the venv)."""
     h, w, _ = pixels.shape
@@ -230,7 +255,7 @@ class Reference:
 
     def features(self, pixels):
         x = pixels.astype(np.float32) * np.float32(1.0 / 255.0)
-        x = (x - np.float32(0.5)) / np.float32(0.5)
+        x = (x - np.array(MEAN, dtype=np.float32)) / np.array(STD, dtype=np.float32)
         x = x.transpose(2, 0, 1)[None].astype(np.float32)
         return self.vision.run(None, {"pixel_values": x})[0][0]
 
@@ -299,6 +324,8 @@ def main():
     save(decoder(rng, vocab), out / "onnx" / "decoder_model_merged.onnx")
     save(embed_tokens(np.random.default_rng(1), 64, width=6), out / "bad" / "embed-dim.onnx")
     save(decoder(np.random.default_rng(2), 64, past_rank=3), out / "bad" / "past-rank.onnx")
+    save(bad_vision(tiles=False), out / "bad" / "vision-mask.onnx")
+    save(bad_vision(tiles=True), out / "bad" / "vision-5d.onnx")
     (out / "config.json").write_text(
         json.dumps(
             {
@@ -321,8 +348,8 @@ def main():
                 "do_rescale": True,
                 "rescale_factor": 1.0 / 255.0,
                 "do_normalize": True,
-                "image_mean": [0.5, 0.5, 0.5],
-                "image_std": [0.5, 0.5, 0.5],
+                "image_mean": MEAN,
+                "image_std": STD,
             },
             indent=2,
         )
@@ -344,7 +371,10 @@ def main():
     }
     for name, case in cases.items():
         assert case["min_margin"] > 1e-3, f"case {name}: a near tie ({case['min_margin']}); pick another seed"
-    (out / "reference.json").write_text(json.dumps({"image_tokens": IMAGE_TOKENS, "cases": cases}, indent=2))
+    features = [round(float(v), 6) for v in ref.features(pixels).reshape(-1)]
+    (out / "reference.json").write_text(
+        json.dumps({"image_tokens": IMAGE_TOKENS, "image_features": features, "cases": cases}, indent=2)
+    )
 
 
 if __name__ == "__main__":

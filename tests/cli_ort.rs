@@ -1,12 +1,16 @@
 //! The `ambres` binary with the ONNX Runtime backend: `ask` and `eval --backend ort --model DIR` on the tiny
 //! seeded VLM (scripts/make_tiny_onnx_vlm.py: random weights, so its answers are noise but schema-valid),
 //! `demo --segmenter sam2|dinov2` (the tiny SAM2 graphs, the real DINOv2 weights), and the refusals of
-//! incomplete or misplaced options (exit code 2, before any model is loaded).
+//! incomplete or misplaced options (exit code 2, before any model is loaded); and `examples/ort.rs`.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
 use ambres_test_support::require_fixture;
+
+#[path = "../examples/ort.rs"]
+#[allow(dead_code)]
+mod ort_example;
 
 const TINY_VLM: &str = "onnx/tiny-vlm/reference.json";
 const SAM2_ENCODER: &str = "onnx/tiny-sam2/encoder.onnx";
@@ -151,7 +155,7 @@ type Refusal<'a> = (&'a [&'a str], Vec<(&'a str, &'a Path)>, &'a str);
 fn incomplete_or_misplaced_ort_options_are_refused() {
     let image = vlm_dir(require_fixture!(TINY_VLM)).join("image.png");
     let missing = Path::new("/nonexistent/graph.onnx");
-    let cases: [Refusal; 5] = [
+    let cases: [Refusal; 7] = [
         (
             &["demo", "--segmenter", "sam2"],
             vec![("--sam2-encoder", missing)],
@@ -177,10 +181,91 @@ fn incomplete_or_misplaced_ort_options_are_refused() {
             vec![("--image", &image), ("--model", missing)],
             "--model is an option of",
         ),
+        (
+            &[
+                "ask",
+                "--backend",
+                "mock",
+                "--ctx",
+                "512",
+                "--task",
+                "Pick up the cube.",
+            ],
+            vec![("--image", &image)],
+            "--ctx is an option of",
+        ),
+        (
+            &[
+                "ask",
+                "--backend",
+                "ort",
+                "--ctx",
+                "0",
+                "--task",
+                "Pick up the cube.",
+            ],
+            vec![("--image", &image), ("--model", missing)],
+            "--ctx",
+        ),
     ];
     for (args, paths, needle) in cases {
         let out = ambres(args, &paths);
         assert_eq!(out.status.code(), Some(2), "{args:?}: {}", stderr(&out));
         assert!(stderr(&out).contains(needle), "{args:?}: {}", stderr(&out));
+    }
+}
+
+#[test]
+fn ctx_sets_the_onnx_vlm_context() {
+    let dir = vlm_dir(require_fixture!(TINY_VLM));
+    let out_dir = tempfile::tempdir().unwrap();
+    let ask = |ctx: &str| {
+        ambres(
+            &[
+                "ask",
+                "--backend",
+                "ort",
+                "--threads",
+                "1",
+                "--ctx",
+                ctx,
+                "--task",
+                "Put the red block in the bowl.",
+                "--answer",
+                "I mean the red block",
+            ],
+            &[
+                ("--model", &dir),
+                ("--image", &dir.join("image.png")),
+                ("--out", out_dir.path()),
+            ],
+        )
+    };
+    // The image alone takes 16 positions: a context of 20 leaves no room for the prompt.
+    let out = ask("20");
+    assert!(!out.status.success(), "{:?}", out.status);
+    assert!(stderr(&out).contains("context of 20"), "{}", stderr(&out));
+    let out = ask("1024");
+    assert!(
+        matches!(out.status.code(), Some(0 | 4 | 5)),
+        "{:?}: {}",
+        out.status,
+        stderr(&out)
+    );
+}
+
+#[tokio::test]
+async fn the_ort_example_runs_the_dialogue_with_a_dinov2_segmenter() {
+    let dir = vlm_dir(require_fixture!(TINY_VLM));
+    let dinov2 = require_fixture!(DINOV2);
+    let lines = ort_example::run(&dir, None, Some(&dinov2)).await.unwrap();
+    assert!(lines[0].starts_with("model: ort:tiny-vlm"), "{lines:?}");
+    assert!(lines[1].starts_with("objects: ["), "{lines:?}");
+    // Every located object with a point has a DINOv2 mask.
+    for line in lines.iter().filter(|l| l.contains(" px, mask area ")) {
+        assert!(
+            line.contains("[Point") == line.contains("mask area Some("),
+            "{line}"
+        );
     }
 }

@@ -1,8 +1,9 @@
 # A tiny vision-language model in the ONNX export layout (vision_encoder / embed_tokens /
 # decoder_model_merged with past_key_values; the Mistral tokenizer fixture plus an `<image>` token; an [INST]
-# template; a preprocessor config; two bad graphs) and the greedy tokens of a Python onnxruntime loop over it, written by
-# scripts/make_tiny_onnx_vlm.py (seeded; the graphs are checked by sha256, the reference is recomputed with
-# them). Needs the venv of 50-onnxruntime.sh (plus Python `tokenizers`) and the tokenizer of 10-tokenizers.sh.
+# template; a preprocessor config with CLIP's mean and std; four bad graphs) and the greedy tokens of a
+# Python onnxruntime loop over it, written by scripts/make_tiny_onnx_vlm.py (seeded; the graphs and the
+# preprocessor config are checked by sha256, the reference is recomputed with them). Needs the venv of
+# 50-onnxruntime.sh (plus Python `tokenizers`) and the tokenizer of 10-tokenizers.sh.
 # Sourced by scripts/fixtures.sh.
 vlm_dir="$AMBRES_FIXTURES/onnx/tiny-vlm"
 vlm_files=(
@@ -11,9 +12,12 @@ vlm_files=(
   "onnx/decoder_model_merged.onnx 1cf9bfb0b39427dbfd37113c0cd1704d2a4d1830b972ddb40c3f484ceb4b9a6e"
   "bad/embed-dim.onnx 8b876752b32d6b464e1e7226ad168c44a058cbafc02d59295d56125b2ed46521"
   "bad/past-rank.onnx 4e0eaa9b8bb235ad63093b3e057ca657169c4b2559f80a58bee40f92bf2e02da"
+  "bad/vision-mask.onnx 082ee234ce8f0f7f4fcc2d831504965386ee14b937cf78e251b910daf7e190b1"
+  "bad/vision-5d.onnx a7391778482838de3060604de9a8e344ebbcb4a063ce33630c9927e541d4f71c"
   "image.png 6654383997a2cdc2531388b5814b8ba84845b8623895c720d72fa08b0faeba66"
   "tokenizer.json 2875d4209a3dbf14abeadee022faeccc567bb2bdb129646594fcb7cbb48df3ba"
-  reference.json config.json tokenizer_config.json preprocessor_config.json
+  "preprocessor_config.json 1f4c79acb3eeee994e08238055ec232780e2ffa43bb7f2fd96761ad168a3f1ac"
+  reference.json config.json tokenizer_config.json
 )
 vlm_pins=(tokenizers==0.23.2)
 venv_generate --fresh "the tiny ONNX VLM and its reference tokens" "$vlm_dir" vlm_files vlm_pins \

@@ -17,6 +17,10 @@ pub fn sidecar(image: &Path) -> PathBuf {
     image.with_extension("annotation.json")
 }
 
+/// The context size llama-cpp and candle get without `--ctx`.
+#[cfg(any(feature = "llama-cpp", feature = "candle"))]
+const DEFAULT_CTX: u32 = 4096;
+
 /// The backends compiled into this binary, in the order `--help` and errors list them.
 pub const COMPILED_IN: &[&str] = &[
     #[cfg(feature = "mock")]
@@ -82,10 +86,11 @@ pub struct BackendArgs {
     #[arg(long, value_name = "GGUF[:SCALE]", value_parser = ambres::llama_cpp::parse_lora_arg)]
     pub lora: Vec<(PathBuf, f32)>,
 
-    /// llama-cpp, candle: context size in tokens.
-    #[cfg(any(feature = "llama-cpp", feature = "candle"))]
-    #[arg(long, value_name = "TOKENS", default_value_t = 4096)]
-    pub ctx: u32,
+    /// llama-cpp, candle, ort: context size in tokens (default: 4096 for llama-cpp and candle; ort: the
+    /// model's `max_position_embeddings`).
+    #[cfg(any(feature = "llama-cpp", feature = "candle", feature = "ort"))]
+    #[arg(long, value_name = "TOKENS", value_parser = clap::value_parser!(u32).range(1..))]
+    pub ctx: Option<u32>,
 
     /// candle: the model's Hugging Face tokenizer.json (needed for SentencePiece GGUFs such as Gemma's;
     /// default: the byte-level BPE vocabulary in the GGUF).
@@ -146,6 +151,10 @@ impl BackendArgs {
         #[cfg(any(feature = "llama-cpp", feature = "candle", feature = "ort"))]
         if self.model.is_some() {
             given.push(("--model", &["llama-cpp", "candle", "ort"]));
+        }
+        #[cfg(any(feature = "llama-cpp", feature = "candle", feature = "ort"))]
+        if self.ctx.is_some() {
+            given.push(("--ctx", &["llama-cpp", "candle", "ort"]));
         }
         #[cfg(feature = "llama-cpp")]
         if self.mmproj.is_some() {
@@ -310,7 +319,7 @@ mod llama_cpp {
     use ambres::llama_cpp::LlamaCppBuilder;
     use ambres::model::Vlm;
 
-    use super::{BackendArgs, CliError};
+    use super::{BackendArgs, CliError, DEFAULT_CTX};
 
     /// A GGUF model (and projector) loaded with llama.cpp, in core's guided-decoding loop.
     pub fn build(args: &BackendArgs) -> Result<Arc<dyn Vlm>, CliError> {
@@ -319,7 +328,8 @@ mod llama_cpp {
                 "the llama-cpp backend needs --model FILE.gguf (and --mmproj FILE.gguf for images)",
             ))
         })?;
-        let mut builder = LlamaCppBuilder::new(model).with_context_size(args.ctx);
+        let mut builder =
+            LlamaCppBuilder::new(model).with_context_size(args.ctx.unwrap_or(DEFAULT_CTX));
         if let Some(mmproj) = &args.mmproj {
             builder = builder.with_mmproj(mmproj);
         }
@@ -341,7 +351,7 @@ mod candle {
     use ambres::candle::CandleBuilder;
     use ambres::model::Vlm;
 
-    use super::{BackendArgs, CliError};
+    use super::{BackendArgs, CliError, DEFAULT_CTX};
 
     /// A GGUF text model loaded with candle, in core's guided-decoding loop.
     pub fn build(args: &BackendArgs) -> Result<Arc<dyn Vlm>, CliError> {
@@ -351,7 +361,8 @@ mod candle {
                  SentencePiece models)",
             ))
         })?;
-        let mut builder = CandleBuilder::new(model).with_context_size(args.ctx as usize);
+        let mut builder =
+            CandleBuilder::new(model).with_context_size(args.ctx.unwrap_or(DEFAULT_CTX) as usize);
         if let Some(tokenizer) = &args.tokenizer {
             builder = builder.with_tokenizer(tokenizer);
         }
@@ -380,6 +391,9 @@ mod ort {
         let mut builder = OrtVlmBuilder::new(dir);
         if let Some(threads) = args.threads {
             builder = builder.with_threads(threads as usize);
+        }
+        if let Some(ctx) = args.ctx {
+            builder = builder.with_context_size(ctx as usize);
         }
         let model = builder.build().map_err(CliError::refused)?;
         Ok(Arc::new(model.into_vlm()))

@@ -6,18 +6,39 @@
 //! scripts/fixtures.sh            # the graphs, ONNX Runtime 1.32 and the Python venv
 //! cargo run --release -p ambres-ort --example bench_vs_python -- [THREADS] [ROUNDS]
 //! ```
-//! Python does SAM2's reference pre/post-processing (scripts/make_tiny_sam2.py) and, for DINOv2, the resize,
-//! normalisation and graph run only (our click-to-mask step has no Python counterpart, so that ratio also
-//! prices it). Ratios are Python's time over ours: at least 0.95 means our pre/post-processing costs nothing
-//! that matters. Medians over ROUNDS × 4 images (640×480).
+//! What each side's time per mask includes (median over ROUNDS × 4 images of 640×480):
+//! - SAM2, first object: ours and Python's both do the reference preprocessing (bilinear resize to 1024,
+//!   ImageNet normalisation), the encoder, the point transform, the decoder, mask upsampling, the threshold and
+//!   best-of-three (Python: scripts/make_tiny_sam2.py's reference code). Second object: the decoder and the
+//!   post-processing on the cached embedding.
+//! - DINOv2, first object: ours is a whole `segment_blocking` call (resize to 224 with a triangle filter,
+//!   normalisation, the graph, feature normalisation and the click-to-mask step); Python's is its resize
+//!   (bilinear, numpy), normalisation and the graph; it has no click-to-mask step, so the ratio charges all of
+//!   ours against us. Also timed: the graph alone on both sides (our session from
+//!   `SessionSettings::open`), and what our first object costs beyond the graph, with the part of it that the
+//!   click-to-mask step takes (a cached second object).
+//!
+//! Sessions on both sides: one per graph, THREADS intra-op threads, one inter-op thread, everything else ONNX
+//! Runtime's defaults (all graph optimisations, memory pattern and CPU arena on, intra-op threads spinning
+//! after a run). One session per graph matters on a small machine: a second session that starts while the
+//! first one's threads still spin waits for the cores (with three DINOv2 sessions, ours measured 0.78–0.88 of
+//! Python's speed here; with spinning off, 1.04). Phases run in turn (SAM2, DINOv2, the DINOv2 graph alone);
+//! within each, Python runs as a server that times one image per request, the two sides alternate image by
+//! image and so does which side goes first, so a machine load that changes during the run weighs on both
+//! alike. Round 0 of each phase warms up and is not counted. The first object on an image is on a fresh
+//! observation (one pixel changed per round, so its id is new to the cache).
+//! Ratios are Python's time over ours: at least 0.95 means our pre/post-processing costs nothing that
+//! matters.
 
+use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
-use std::process::Command;
+use std::process::{Command, Stdio};
 use std::time::Instant;
 
 use ambres_core::scene::{Observation, Point};
 use ambres_core::segment::SegmentPrompt;
-use ambres_ort::{DinoBuilder, Sam2Builder, SessionSettings};
+use ambres_ort::ort::value::Tensor;
+use ambres_ort::{BlockingSegmenter, DinoBuilder, Sam2Builder, SessionSettings};
 
 const IMAGES: usize = 4;
 const WIDTH: u32 = 640;
@@ -52,6 +73,25 @@ fn scene(seed: u32) -> (image::RgbImage, Point, Point) {
     (image, centre(rects[0]), centre(rects[1]))
 }
 
+/// `image` as a DINOv2 input [3, 224, 224]: nearest pixels, ImageNet mean and std.
+fn graph_input(image: &image::RgbImage) -> Vec<f32> {
+    const SIDE: u32 = 224;
+    const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+    const STD: [f32; 3] = [0.229, 0.224, 0.225];
+    let plane = (SIDE * SIDE) as usize;
+    let mut out = vec![0.0f32; 3 * plane];
+    for y in 0..SIDE {
+        for x in 0..SIDE {
+            let p = image.get_pixel(x * image.width() / SIDE, y * image.height() / SIDE);
+            for c in 0..3 {
+                out[c * plane + (y * SIDE + x) as usize] =
+                    (f32::from(p[c]) / 255.0 - MEAN[c]) / STD[c];
+            }
+        }
+    }
+    out
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let threads: usize = args.first().map_or(Ok(2), |t| t.parse())?;
@@ -77,62 +117,32 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         scenes.push((Observation::new(image)?, click, second));
     }
 
-    // Ours. Uncached: a segmenter without an embedding cache (encoder + decoder every call); cached: the
-    // second object on an image whose embedding the first object left in the cache.
-    let uncached_sam2 = Sam2Builder::new(&encoder, &decoder)
-        .with_settings(settings.clone())
-        .with_embedding_cache(0)
-        .build()?;
-    let cached_sam2 = Sam2Builder::new(&encoder, &decoder)
+    // Ours: one session per graph, as Python has (several sessions that run one after another compete for
+    // the cores while the finished one's threads still spin). The first object on an image is on a fresh
+    // observation (a new id: nothing cached), the second one on the same observation (its embedding
+    // cached).
+    let sam2 = Sam2Builder::new(&encoder, &decoder)
         .with_settings(settings.clone())
         .build()?;
     let dino = DinoBuilder::new(&dinov2)
         .with_settings(settings.clone())
-        .with_embedding_cache(0)
         .build()?;
-    let cached_dino = DinoBuilder::new(&dinov2).with_settings(settings).build()?;
-    let prompt = |p: Point| SegmentPrompt::new().with_foreground(p);
-    let (mut sam2_first, mut sam2_second, mut dino_first, mut dino_second) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for round in 0..=rounds {
-        for (obs, click, second) in &scenes {
-            let time = |f: &dyn Fn()| {
-                let t = Instant::now();
-                f();
-                t.elapsed().as_secs_f64() * 1000.0
-            };
-            let a = time(&|| {
-                uncached_sam2
-                    .segment_blocking(obs, &prompt(*click))
-                    .unwrap();
-            });
-            cached_sam2.segment_blocking(obs, &prompt(*click))?;
-            let b = time(&|| {
-                cached_sam2.segment_blocking(obs, &prompt(*second)).unwrap();
-            });
-            let c = time(&|| {
-                dino.segment_blocking(obs, &prompt(*click)).unwrap();
-            });
-            cached_dino.segment_blocking(obs, &prompt(*click))?;
-            let d = time(&|| {
-                cached_dino.segment_blocking(obs, &prompt(*second)).unwrap();
-            });
-            if round > 0 {
-                // Round 0 warms up.
-                sam2_first.push(a);
-                sam2_second.push(b);
-                dino_first.push(c);
-                dino_second.push(d);
-            }
-        }
-    }
+    // The DINOv2 graph alone, in a session opened with the same settings, on a [1, 3, 224, 224] input per
+    // image (nearest-pixel samples, ImageNet-normalised: realistic values; the graph's time does not
+    // depend on them).
+    let mut plain = settings.open(&dinov2)?;
+    let plain_input = plain.inputs()[0].name().to_string();
+    let graph_inputs: Vec<Vec<f32>> = scenes
+        .iter()
+        .map(|(obs, _, _)| graph_input(obs.image()))
+        .collect();
 
-    // Python onnxruntime on the same graphs, images and threads.
+    // Python onnxruntime on the same graphs, images and threads, as a server of rounds.
     let manifest = work.join("manifest.json");
     std::fs::write(
         &manifest,
         serde_json::to_vec(&serde_json::json!({
-            "threads": threads, "rounds": rounds, "images": manifest_images,
+            "threads": threads, "images": manifest_images,
             "graphs": {"sam2_encoder": encoder, "sam2_decoder": decoder, "dinov2": dinov2},
         }))?,
     )?;
@@ -143,24 +153,105 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .join("venv/bin/python");
     let script =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/bench_ort_python.py");
-    let out = Command::new(&python).arg(&script).arg(&manifest).output()?;
-    if !out.status.success() {
-        return Err(format!(
-            "{}: {}",
-            python.display(),
-            String::from_utf8_lossy(&out.stderr)
-        )
-        .into());
+    let mut server = Command::new(&python)
+        .arg(&script)
+        .arg(&manifest)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .map_err(|e| format!("{}: {e}", python.display()))?;
+    let mut to_py = server.stdin.take().ok_or("no stdin")?;
+    let mut from_py = BufReader::new(server.stdout.take().ok_or("no stdout")?).lines();
+    let mut ask_python =
+        move |phase: &str| -> Result<serde_json::Value, Box<dyn std::error::Error>> {
+            writeln!(to_py, "{phase}")?;
+            to_py.flush()?;
+            let line = from_py
+                .next()
+                .ok_or("the Python side stopped (see its error above)")??;
+            Ok(serde_json::from_str(&line)?)
+        };
+    if ask_python("hello")? != "ready" {
+        return Err("the Python side did not start".into());
     }
-    let py: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-    let py_ms = |key: &str| py[key].as_f64().unwrap_or(f64::NAN);
+    let prompt = |p: Point| SegmentPrompt::new().with_foreground(p);
+    let ms = |t: Instant| t.elapsed().as_secs_f64() * 1000.0;
+    // Series: ours then Python's, per phase.
+    let (mut sam2_first, mut sam2_second, mut py_sam2_first, mut py_sam2_second) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut dino_first, mut dino_second, mut py_dino) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut graph, mut py_graph) = (Vec::new(), Vec::new());
+    type Res<T> = Result<T, Box<dyn std::error::Error>>;
+    for phase in ["sam2", "dinov2", "graph"] {
+        for round in 0..=rounds {
+            for (i, ((obs, click, other), pixels)) in scenes.iter().zip(&graph_inputs).enumerate() {
+                let mut ours = || -> Res<(f64, f64)> {
+                    if phase == "graph" {
+                        let input = Tensor::from_array(([1usize, 3, 224, 224], pixels.clone()))?;
+                        let t = Instant::now();
+                        plain.run(ambres_ort::ort::inputs![plain_input.as_str() => input])?;
+                        return Ok((ms(t), f64::NAN));
+                    }
+                    // Observation ids are digests of the pixels: one pixel changed per round makes the
+                    // image new to the cache.
+                    let mut image = obs.image().clone();
+                    image.get_pixel_mut(0, 0).0[2] = round as u8;
+                    let fresh = Observation::new(image)?;
+                    let seg: &dyn BlockingSegmenter = if phase == "sam2" { &*sam2 } else { &*dino };
+                    let t = Instant::now();
+                    seg.segment_blocking(&fresh, &prompt(*click))?;
+                    let first = ms(t);
+                    let t = Instant::now();
+                    seg.segment_blocking(&fresh, &prompt(*other))?;
+                    Ok((first, ms(t)))
+                };
+                // The two sides alternate image by image, and which goes first alternates too.
+                let request = format!("{phase} {i}");
+                let (mine, theirs) = if (round + i) % 2 == 0 {
+                    let mine = ours()?;
+                    (mine, ask_python(&request)?)
+                } else {
+                    let theirs = ask_python(&request)?;
+                    (ours()?, theirs)
+                };
+                if round == 0 {
+                    continue; // warm-up
+                }
+                let py = |k: &str| {
+                    theirs[k]
+                        .as_f64()
+                        .ok_or_else(|| format!("the Python side gave no `{k}`"))
+                };
+                match phase {
+                    "sam2" => {
+                        sam2_first.push(mine.0);
+                        sam2_second.push(mine.1);
+                        py_sam2_first.push(py("first")?);
+                        py_sam2_second.push(py("second")?);
+                    }
+                    "dinov2" => {
+                        dino_first.push(mine.0);
+                        dino_second.push(mine.1);
+                        py_dino.push(py("first")?);
+                    }
+                    _ => {
+                        graph.push(mine.0);
+                        py_graph.push(py("first")?);
+                    }
+                }
+            }
+        }
+    }
+    ask_python("quit").ok();
+    server.wait()?;
     std::fs::remove_dir_all(&work)?;
 
-    let (s1, s2, d1, d2) = (
+    let (s1, s2, d1, d2, dg) = (
         median(sam2_first),
         median(sam2_second),
         median(dino_first),
         median(dino_second),
+        median(graph),
     );
     println!(
         "threads {threads}, {rounds} rounds x {IMAGES} images of {WIDTH}x{HEIGHT}; median ms per mask"
@@ -176,17 +267,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     row(
         "SAM2 tiny, first object (encoder + decoder)",
         s1,
-        py_ms("sam2_uncached_ms"),
+        median(py_sam2_first),
     );
     row(
         "SAM2 tiny, second object (cached embedding)",
         s2,
-        py_ms("sam2_cached_ms"),
+        median(py_sam2_second),
     );
     row(
-        "DINOv2 ViT-S/14, first object (Python: graph only)",
+        "DINOv2 ViT-S/14, first object (ours: + click-to-mask)",
         d1,
-        py_ms("dinov2_ms"),
+        median(py_dino),
+    );
+    row("DINOv2 ViT-S/14, the graph alone", dg, median(py_graph));
+    println!(
+        "DINOv2, ours beyond the graph (first object minus the graph alone; medians of separate series, so \
+         noisy): {:.1} ms, of which the click-to-mask step (a cached second object) {d2:.1} ms",
+        d1 - dg
     );
     println!(
         "cached-embedding speed-up for a second object: SAM2 {:.1}x, DINOv2 {:.1}x",

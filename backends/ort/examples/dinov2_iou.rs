@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use ambres_core::dataset::Dataset;
 use ambres_core::segment::SegmentPrompt;
-use ambres_ort::{DinoBuilder, SessionSettings};
+use ambres_ort::{BlockingSegmenter, DinoBuilder, SessionSettings};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();

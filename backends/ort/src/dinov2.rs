@@ -31,12 +31,13 @@ use ambres_core::scene::{Mask, Observation, Point};
 use ambres_core::segment::{EmbeddingCache, PointLabel, ScoredMask, SegmentPrompt};
 use ambres_core::{Error, Result};
 use image::RgbImage;
-use image::imageops::FilterType;
 use ort::session::Session;
 use ort::value::{Tensor, TensorElementType};
 
 use crate::graph::{Graph, shape_text};
-use crate::imageops::{IMAGENET_MEAN, IMAGENET_STD, resize_bilinear};
+use crate::imageops::{
+    IMAGENET_MEAN, IMAGENET_STD, resize_bilinear_window, resize_triangle_normalized,
+};
 use crate::runtime::{BACKEND, SessionSettings, ort_error};
 use crate::segmenter::{BlockingSegmenter, OrtSegmenter};
 
@@ -215,7 +216,81 @@ impl BlockingSegmenter for Dino {
         observation: &Observation,
         prompt: &SegmentPrompt,
     ) -> Result<Vec<ScoredMask>> {
-        Dino::segment_blocking(self, observation, prompt)
+        prompt.validate(observation.width(), observation.height())?;
+        let enc = self.cache.get_or_encode(observation, |o| self.encode(o))?;
+        let (w, h) = (observation.width() as usize, observation.height() as usize);
+        let mut fg: Vec<Point> = prompt.foreground().collect();
+        if fg.is_empty() {
+            fg.extend(prompt.bbox().map(|b| b.centre()));
+        }
+        let bg: Vec<Point> = prompt
+            .points()
+            .iter()
+            .filter(|p| p.label == PointLabel::Background)
+            .map(|p| p.point)
+            .collect();
+        let g = self.grid;
+        let queries: Vec<Vec<f32>> = fg.iter().map(|p| self.sample(&enc, *p, w, h)).collect();
+        let vetoes: Vec<Vec<f32>> = bg.iter().map(|p| self.sample(&enc, *p, w, h)).collect();
+        let sims: Vec<f32> = enc
+            .features
+            .chunks(enc.dim)
+            .map(|f| {
+                let s = queries.iter().map(|q| dot(f, q)).fold(f32::MIN, f32::max);
+                let v = vetoes.iter().map(|q| dot(f, q)).fold(f32::MIN, f32::max);
+                if v > s { -1.0 } else { s }
+            })
+            .collect();
+        let threshold = otsu(&sims).clamp(self.tuning.min_threshold, self.tuning.max_threshold);
+        let seeds: Vec<usize> = fg.iter().map(|p| patch_of(*p, w, h, g)).collect();
+        let coarse = component(g, g, |i| sims[i] >= threshold, &seeds);
+        // The window: the coarse region's box grown by one patch, in pixels (within the prompt's box).
+        let (mut x0, mut y0, mut x1, mut y1) = (g, g, 0, 0);
+        for (i, _) in coarse.iter().enumerate().filter(|(_, c)| **c) {
+            let (px, py) = (i % g, i / g);
+            (x0, y0, x1, y1) = (x0.min(px), y0.min(py), x1.max(px + 1), y1.max(py + 1));
+        }
+        let to_px = |p: usize, n: usize| (p * n).div_ceil(g).min(n);
+        let mut win = [
+            to_px(x0.saturating_sub(1), w),
+            to_px(y0.saturating_sub(1), h),
+            to_px((x1 + 1).min(g), w),
+            to_px((y1 + 1).min(g), h),
+        ];
+        if let Some(b) = prompt.bbox() {
+            let b = b.clamped(w as u32, h as u32);
+            win = [
+                win[0].max(b.x0().floor() as usize),
+                win[1].max(b.y0().floor() as usize),
+                win[2].min(b.x1().ceil() as usize),
+                win[3].min(b.y1().ceil() as usize),
+            ];
+        }
+        let local = self.refine(
+            observation.image(),
+            &enc,
+            &sims,
+            threshold,
+            &coarse,
+            win,
+            &fg,
+        );
+        // The mask is the window's; its score the mean patch similarity over its pixels, row-major.
+        let [x0, y0, x1, _] = win;
+        let ww = x1.saturating_sub(x0);
+        let mut mask = vec![false; w * h];
+        let (mut sum, mut count) = (0.0f32, 0usize);
+        for (i, _) in local.iter().enumerate().filter(|(_, m)| **m) {
+            let (x, y) = (x0 + i % ww, y0 + i / ww);
+            mask[y * w + x] = true;
+            sum += sims[patch_of(Point::new(x as f32, y as f32), w, h, g)];
+            count += 1;
+        }
+        let score = if count == 0 { 0.0 } else { sum / count as f32 };
+        Ok(vec![ScoredMask::new(
+            Mask::new(w as u32, h as u32, mask)?,
+            score,
+        )?])
     }
 }
 
@@ -227,20 +302,12 @@ impl Dino {
 
     fn encode(&self, observation: &Observation) -> Result<Encoding> {
         let side = self.side;
-        let small = image::imageops::resize(
+        let pixels = resize_triangle_normalized(
             observation.image(),
-            side as u32,
-            side as u32,
-            FilterType::Triangle,
+            (side, side),
+            IMAGENET_MEAN,
+            IMAGENET_STD,
         );
-        let plane = side * side;
-        let mut pixels = vec![0.0f32; 3 * plane];
-        for (i, px) in small.pixels().enumerate() {
-            for c in 0..3 {
-                pixels[c * plane + i] =
-                    (f32::from(px[c]) / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
-            }
-        }
         let input = Tensor::from_array(([1usize, 3, side, side], pixels))
             .map_err(|e| ort_error(format!("cannot build the image tensor: {e}"), e))?;
         let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
@@ -292,89 +359,6 @@ impl Dino {
         })
     }
 
-    /// The mask for `prompt`, synchronously on the calling thread (errors as `SegmentPrompt::validate`,
-    /// [`Error::Model`] when ONNX Runtime fails).
-    pub fn segment_blocking(
-        &self,
-        observation: &Observation,
-        prompt: &SegmentPrompt,
-    ) -> Result<Vec<ScoredMask>> {
-        prompt.validate(observation.width(), observation.height())?;
-        let enc = self.cache.get_or_encode(observation, |o| self.encode(o))?;
-        let (w, h) = (observation.width() as usize, observation.height() as usize);
-        let mut fg: Vec<Point> = prompt.foreground().collect();
-        if fg.is_empty() {
-            fg.extend(prompt.bbox().map(|b| b.centre()));
-        }
-        let bg: Vec<Point> = prompt
-            .points()
-            .iter()
-            .filter(|p| p.label == PointLabel::Background)
-            .map(|p| p.point)
-            .collect();
-        let g = self.grid;
-        let queries: Vec<Vec<f32>> = fg.iter().map(|p| self.sample(&enc, *p, w, h)).collect();
-        let vetoes: Vec<Vec<f32>> = bg.iter().map(|p| self.sample(&enc, *p, w, h)).collect();
-        let sims: Vec<f32> = enc
-            .features
-            .chunks(enc.dim)
-            .map(|f| {
-                let s = queries.iter().map(|q| dot(f, q)).fold(f32::MIN, f32::max);
-                let v = vetoes.iter().map(|q| dot(f, q)).fold(f32::MIN, f32::max);
-                if v > s { -1.0 } else { s }
-            })
-            .collect();
-        let threshold = otsu(&sims).clamp(self.tuning.min_threshold, self.tuning.max_threshold);
-        let seeds: Vec<usize> = fg.iter().map(|p| patch_of(*p, w, h, g)).collect();
-        let coarse = component(g, g, |i| sims[i] >= threshold, &seeds);
-        // The window: the coarse region's box grown by one patch, in pixels (within the prompt's box).
-        let (mut x0, mut y0, mut x1, mut y1) = (g, g, 0, 0);
-        for (i, _) in coarse.iter().enumerate().filter(|(_, c)| **c) {
-            let (px, py) = (i % g, i / g);
-            (x0, y0, x1, y1) = (x0.min(px), y0.min(py), x1.max(px + 1), y1.max(py + 1));
-        }
-        let to_px = |p: usize, n: usize| (p * n).div_ceil(g).min(n);
-        let mut win = [
-            to_px(x0.saturating_sub(1), w),
-            to_px(y0.saturating_sub(1), h),
-            to_px((x1 + 1).min(g), w),
-            to_px((y1 + 1).min(g), h),
-        ];
-        if let Some(b) = prompt.bbox() {
-            let b = b.clamped(w as u32, h as u32);
-            win = [
-                win[0].max(b.x0().floor() as usize),
-                win[1].max(b.y0().floor() as usize),
-                win[2].min(b.x1().ceil() as usize),
-                win[3].min(b.y1().ceil() as usize),
-            ];
-        }
-        let mask = self.refine(
-            observation.image(),
-            &enc,
-            &sims,
-            threshold,
-            &coarse,
-            win,
-            &fg,
-        );
-        let inside: Vec<f32> = mask
-            .iter()
-            .enumerate()
-            .filter(|(_, m)| **m)
-            .map(|(i, _)| sims[patch_of(Point::new((i % w) as f32, (i / w) as f32), w, h, g)])
-            .collect();
-        let score = if inside.is_empty() {
-            0.0
-        } else {
-            inside.iter().sum::<f32>() / inside.len() as f32
-        };
-        Ok(vec![ScoredMask::new(
-            Mask::new(w as u32, h as u32, mask)?,
-            score,
-        )?])
-    }
-
     /// The normalised feature under pixel `p` (bilinear over patch centres).
     fn sample(&self, enc: &Encoding, p: Point, w: usize, h: usize) -> Vec<f32> {
         let g = self.grid;
@@ -398,6 +382,8 @@ impl Dino {
         out
     }
 
+    /// The object's pixels inside the window `[x0, y0, x1, y1]`, row-major over the window (empty when the
+    /// window is).
     #[allow(clippy::too_many_arguments)]
     fn refine(
         &self,
@@ -406,22 +392,23 @@ impl Dino {
         sims: &[f32],
         threshold: f32,
         coarse: &[bool],
-        [x0, y0, x1, y1]: [usize; 4],
+        window: [usize; 4],
         fg: &[Point],
     ) -> Vec<bool> {
         let (w, h) = (image.width() as usize, image.height() as usize);
         let g = self.grid;
-        let mut out = vec![false; w * h];
+        let [x0, y0, x1, y1] = window;
         let (ww, wh) = (x1.saturating_sub(x0), y1.saturating_sub(y0));
         if ww == 0 || wh == 0 {
-            return out;
+            return Vec::new();
         }
-        // Similarity and saliency at every window pixel.
-        let sim_full = resize_bilinear(sims, 1, (g, g), (h, w));
-        let sal_full = enc
+        // Similarity and saliency at every window pixel (bilinear over the whole image, sampled in the
+        // window only).
+        let sim_win = resize_bilinear_window(sims, 1, (g, g), (h, w), window);
+        let sal_win = enc
             .saliency
             .as_ref()
-            .map(|s| resize_bilinear(s, 1, (self.side, self.side), (h, w)));
+            .map(|s| resize_bilinear_window(s, 1, (self.side, self.side), (h, w), window));
         let colour = |x: usize, y: usize| {
             let p = image.get_pixel(x as u32, y as u32).0;
             [f32::from(p[0]), f32::from(p[1]), f32::from(p[2])]
@@ -443,7 +430,7 @@ impl Dino {
         let mut bg_samples = Vec::new();
         for y in y0..y1 {
             for x in x0..x1 {
-                if sim_full[y * w + x] < threshold - 0.1 && !coarse_at(x, y) {
+                if sim_win[(y - y0) * ww + x - x0] < threshold - 0.1 && !coarse_at(x, y) {
                     bg_samples.push(colour(x, y));
                 }
             }
@@ -456,6 +443,20 @@ impl Dino {
             }
         }
         let bg_centres = kmeans(&bg_samples, 3);
+        // The colour distance to the background and the prior of every window pixel: the same each round.
+        let base: Vec<(f32, f32)> = (0..ww * wh)
+            .map(|i| {
+                let (x, y) = (x0 + i % ww, y0 + i / ww);
+                let d_bg = bg_centres
+                    .iter()
+                    .map(|m| dist(&colour(x, y), m))
+                    .fold(f32::MAX, f32::min);
+                let sal = sal_win.as_ref().map_or(0.5, |m| m[i]);
+                let prior = self.tuning.similarity_weight * (sim_win[i] - threshold)
+                    + self.tuning.saliency_weight * (sal - 0.5);
+                (d_bg, prior)
+            })
+            .collect();
         let seeds: Vec<usize> = fg
             .iter()
             .map(|p| {
@@ -467,24 +468,19 @@ impl Dino {
         let mut local = vec![false; ww * wh];
         for _round in 0..2 {
             let fg_centres = kmeans(&fg_samples, 2);
-            let is_fg = |i: usize| {
-                let (x, y) = (x0 + i % ww, y0 + i / ww);
-                let c = colour(x, y);
-                let d_fg = fg_centres
-                    .iter()
-                    .map(|m| dist(&c, m))
-                    .fold(f32::MAX, f32::min);
-                let d_bg = bg_centres
-                    .iter()
-                    .map(|m| dist(&c, m))
-                    .fold(f32::MAX, f32::min);
-                let s = sim_full[y * w + x];
-                let sal = sal_full.as_ref().map_or(0.5, |m| m[y * w + x]);
-                let prior = self.tuning.similarity_weight * (s - threshold)
-                    + self.tuning.saliency_weight * (sal - 0.5);
-                d_fg - prior < d_bg
-            };
-            local = component(ww, wh, is_fg, &seeds);
+            let object: Vec<bool> = base
+                .iter()
+                .enumerate()
+                .map(|(i, &(d_bg, prior))| {
+                    let c = colour(x0 + i % ww, y0 + i / ww);
+                    let d_fg = fg_centres
+                        .iter()
+                        .map(|m| dist(&c, m))
+                        .fold(f32::MAX, f32::min);
+                    d_fg - prior < d_bg
+                })
+                .collect();
+            local = component(ww, wh, |i| object[i], &seeds);
             fill_holes(&mut local, ww, wh);
             fg_samples = local
                 .iter()
@@ -496,12 +492,7 @@ impl Dino {
                 break;
             }
         }
-        for (i, m) in local.iter().enumerate() {
-            if *m {
-                out[(y0 + i / ww) * w + x0 + i % ww] = true;
-            }
-        }
-        out
+        local
     }
 }
 
@@ -607,20 +598,29 @@ fn fill_holes(mask: &mut [bool], w: usize, h: usize) {
     }
 }
 
-/// `k` colour centres of `samples` (deterministic: seeded from evenly spaced samples; 8 Lloyd rounds).
+/// At most this many samples go into [`kmeans`]: evenly spaced ones stand for a larger set.
+const KMEANS_SAMPLES: usize = 4096;
+
+/// `k` colour centres of `samples` (deterministic: at most [`KMEANS_SAMPLES`] evenly spaced samples, seeded
+/// from evenly spaced ones; 8 Lloyd rounds, nearest by squared distance).
 fn kmeans(samples: &[[f32; 3]], k: usize) -> Vec<[f32; 3]> {
     if samples.is_empty() {
         return Vec::new();
     }
+    let stride = samples.len().div_ceil(KMEANS_SAMPLES);
+    let samples: Vec<[f32; 3]> = samples.iter().step_by(stride).copied().collect();
     let k = k.min(samples.len());
     let mut centres: Vec<[f32; 3]> = (0..k).map(|i| samples[i * samples.len() / k]).collect();
+    let dist2 = |a: &[f32; 3], b: &[f32; 3]| {
+        (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
+    };
     for _ in 0..8 {
         let mut sums = vec![([0f32; 3], 0usize); k];
-        for s in samples {
+        for s in &samples {
             let (best, _) = centres
                 .iter()
                 .enumerate()
-                .map(|(i, c)| (i, dist(s, c)))
+                .map(|(i, c)| (i, dist2(s, c)))
                 .fold((0, f32::MAX), |a, b| if b.1 < a.1 { b } else { a });
             for (acc, v) in sums[best].0.iter_mut().zip(s) {
                 *acc += v;

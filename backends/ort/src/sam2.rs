@@ -289,7 +289,9 @@ impl BlockingSegmenter for Sam2 {
         observation: &Observation,
         prompt: &SegmentPrompt,
     ) -> Result<Vec<ScoredMask>> {
-        Sam2::segment_blocking(self, observation, prompt)
+        prompt.validate(observation.width(), observation.height())?;
+        let embedding = self.cache.get_or_encode(observation, |o| self.encode(o))?;
+        self.decode(observation, &embedding, prompt)
     }
 }
 
@@ -305,19 +307,6 @@ impl Sam2 {
     /// The encoder's input side `S` (1024 for the usual export).
     pub fn image_size(&self) -> usize {
         self.layout.side
-    }
-
-    /// Every mask for `prompt` with its predicted IoU, synchronously, on the calling thread (the
-    /// `Segmenter` impl runs this on a blocking thread). Errors as `SegmentPrompt::validate` for a prompt
-    /// that does not fit the observation, [`Error::Model`] when ONNX Runtime fails.
-    pub fn segment_blocking(
-        &self,
-        observation: &Observation,
-        prompt: &SegmentPrompt,
-    ) -> Result<Vec<ScoredMask>> {
-        prompt.validate(observation.width(), observation.height())?;
-        let embedding = self.cache.get_or_encode(observation, |o| self.encode(o))?;
-        self.decode(observation, &embedding, prompt)
     }
 
     fn encode(&self, observation: &Observation) -> Result<Embedding> {

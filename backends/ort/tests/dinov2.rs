@@ -5,7 +5,7 @@
 use ambres_core::Error;
 use ambres_core::scene::{Mask, Observation, Point};
 use ambres_core::segment::SegmentPrompt;
-use ambres_ort::{DinoBuilder, SessionSettings};
+use ambres_ort::{BlockingSegmenter, DinoBuilder, SessionSettings};
 use ambres_test_support::require_fixture;
 use image::{Rgb, RgbImage};
 

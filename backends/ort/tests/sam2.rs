@@ -8,7 +8,7 @@ use ambres_core::Error;
 use ambres_core::roles::Segmenter;
 use ambres_core::scene::{Observation, PixelBox, Point};
 use ambres_core::segment::{SegmentPrompt, SegmenterExt, best_mask};
-use ambres_ort::{Sam2Builder, Sam2Segmenter, SessionSettings};
+use ambres_ort::{BlockingSegmenter, Sam2Builder, Sam2Segmenter, SessionSettings};
 use ambres_test_support::fixture;
 use image::RgbImage;
 use serde_json::Value;

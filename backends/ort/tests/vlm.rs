@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use ambres_core::Error;
-use ambres_core::model::{ChatRequest, Message, TokenModel, TokenSession};
+use ambres_core::model::{ChatRequest, LocalVlm, Message, TokenModel, TokenSession};
 use ambres_core::outputs::{AmbiguityVerdict, SchemaOutput, TaskObjects};
 use ambres_core::pointing::{parse_points, point_constraint};
 use ambres_core::prompts;
@@ -106,6 +106,146 @@ fn greedy_tokens_equal_the_python_onnxruntime_loop() {
             );
         }
         assert_eq!(greedy(&model, &mut session, want.len()), want, "{case}");
+    }
+}
+
+#[test]
+fn accepting_the_reference_tokens_at_once_gives_the_python_loop_next_token() {
+    let Some(dir) = folder() else { return };
+    let reference: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("reference.json")).unwrap())
+            .unwrap();
+    let model = OrtVlmBuilder::new(&dir)
+        .with_threads(1)
+        .with_reuse_kv_cache(false)
+        .build()
+        .unwrap();
+    for case in ["text", "image", "second_turn"] {
+        let want = ids(&reference["cases"][case]["tokens"]);
+        let messages = case_messages(&dir, case);
+        // All but the last reference token in one decoder run, against one run per token.
+        let (given, last) = (&want[..want.len() - 1], want[want.len() - 1]);
+        let mut batched = model.start(&messages).unwrap();
+        let runs = model.decoder_runs();
+        batched.accept_many(given).unwrap();
+        assert_eq!(model.decoder_runs(), runs + 1, "{case}: one decoder run");
+        let mut single = model.start(&messages).unwrap();
+        for &t in given {
+            single.accept(t).unwrap();
+        }
+        let a = batched.logits().unwrap().to_vec();
+        let b = single.logits().unwrap();
+        let worst = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-3, "{case}: logits differ by {worst}");
+        let best = (0..a.len())
+            .max_by(|&x, &y| a[x].total_cmp(&a[y]).then(y.cmp(&x)))
+            .unwrap() as u32;
+        assert_eq!(best, last, "{case}: the token after the batch");
+        // Nothing at all is no run; a token outside the logits is refused before any run.
+        let runs = model.decoder_runs();
+        batched.accept_many(&[]).unwrap();
+        let err = batched.accept_many(&[want[0], u32::MAX]).unwrap_err();
+        assert!(matches!(err, Error::Model { .. }), "{err}");
+        assert_eq!(model.decoder_runs(), runs);
+        batched.logits().unwrap();
+    }
+}
+
+#[test]
+fn forced_text_is_tokenized_as_a_continuation_and_fast_forwarded() {
+    let Some(dir) = folder() else { return };
+    let model = load(&dir);
+    // The Mistral tokenizer puts `▁` before a text's first word; inside a reply it must not.
+    let text = r#"{"task_objects":["#;
+    let tokens = model.encode(text).expect("plain JSON text tokenizes");
+    assert_eq!(model.vocabulary().decode(&tokens), text.as_bytes());
+    assert_ne!(
+        model.vocabulary().token_bytes(tokens[0]).unwrap().first(),
+        Some(&b' ')
+    );
+    let spaced = model.encode(" red block").unwrap();
+    assert_eq!(
+        spaced
+            .iter()
+            .flat_map(|&t| model.vocabulary().token_bytes(t).unwrap().to_vec())
+            .collect::<Vec<u8>>(),
+        b" red block"
+    );
+    // Special tokens are not plain text: no tokens that would spell something else.
+    assert_eq!(model.encode("<image>"), None);
+    // The guided loop fast-forwards the forced text in one decoder run: the reply is the one it gives when
+    // the same tokens go in one decoder run each (fast-forward may part from the reply without it, which
+    // tokenizes the forced text as the model picks it), in fewer runs.
+    let request = ChatRequest::new(vec![prompts::task_turn(image(&dir), TASK)])
+        .with_constraint(TaskObjects::constraint())
+        .with_max_tokens(64);
+    let fresh = || {
+        OrtVlmBuilder::new(&dir)
+            .with_threads(1)
+            .with_reuse_kv_cache(false)
+            .build()
+            .unwrap()
+    };
+    let batched = fresh();
+    let fast = LocalVlm::new(Arc::new(batched.clone()))
+        .generate(&request)
+        .unwrap();
+    let single = fresh();
+    let slow = LocalVlm::new(Arc::new(OneByOne(single.clone())))
+        .generate(&request)
+        .unwrap();
+    assert_eq!(fast.text(), slow.text());
+    TaskObjects::from_model_text(fast.text()).unwrap();
+    assert!(
+        batched.decoder_runs() < single.decoder_runs(),
+        "{} runs against {}",
+        batched.decoder_runs(),
+        single.decoder_runs()
+    );
+}
+
+/// An [`OrtVlm`] whose sessions take a batch of tokens one decoder run per token (the trait's default
+/// `accept_many`).
+#[derive(Debug)]
+struct OneByOne(OrtVlm);
+
+struct OneByOneSession(ambres_ort::OrtVlmSession);
+
+impl TokenSession for OneByOneSession {
+    fn logits(&mut self) -> ambres_core::Result<&[f32]> {
+        self.0.logits()
+    }
+
+    fn accept(&mut self, token: u32) -> ambres_core::Result<()> {
+        self.0.accept(token)
+    }
+}
+
+impl TokenModel for OneByOne {
+    type Session = OneByOneSession;
+
+    fn name(&self) -> String {
+        self.0.name()
+    }
+
+    fn capabilities(&self) -> ambres_core::model::Capabilities {
+        self.0.capabilities()
+    }
+
+    fn vocabulary(&self) -> &Arc<ambres_core::decoding::Vocabulary> {
+        self.0.vocabulary()
+    }
+
+    fn start(&self, messages: &[Message]) -> ambres_core::Result<OneByOneSession> {
+        self.0.start(messages).map(OneByOneSession)
+    }
+
+    fn encode(&self, text: &str) -> Option<Vec<u32>> {
+        self.0.encode(text)
     }
 }
 
@@ -271,6 +411,18 @@ fn bad_folders_are_typed_errors() {
         assert!(
             matches!(&err, Error::ModelFile { .. }) && err.to_string().contains(needle),
             "{replace:?}: {err}"
+        );
+    }
+    // SmolVLM-style vision encoders are refused when the model is built, not when an image comes.
+    for (graph, needle) in [
+        ("bad/vision-mask.onnx", "pixel_attention_mask"),
+        ("bad/vision-5d.onnx", "image tiles"),
+    ] {
+        let folder = variant(&dir, &[("onnx/vision_encoder.onnx", Some(graph))]);
+        let err = build_error(folder.path());
+        assert!(
+            matches!(&err, Error::Unsupported { .. }) && err.to_string().contains(needle),
+            "{graph}: {err}"
         );
     }
     let not_a_folder = build_error(&dir.join("nothing-here"));

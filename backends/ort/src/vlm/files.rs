@@ -206,6 +206,49 @@ impl Preprocess {
     }
 }
 
+/// `tokenizer.json` changed so that it tokenizes text as the continuation of a reply rather than as the
+/// start of a text: the `Prepend` normalizer that SentencePiece-style tokenizers use to put `▁` before the
+/// first word is dropped, a `Metaspace` pre-tokenizer prepends never, a `ByteLevel` one adds no prefix
+/// space. `None` when nothing needs changing (or the file is not a JSON object).
+pub(crate) fn continuation_tokenizer_json(json: &[u8]) -> Option<Vec<u8>> {
+    fn strip(value: &mut Value) {
+        match value.get("type").and_then(Value::as_str) {
+            Some("Sequence") => {
+                for key in ["normalizers", "pretokenizers"] {
+                    if let Some(Value::Array(items)) = value.get_mut(key) {
+                        items.retain(|n| n.get("type").and_then(Value::as_str) != Some("Prepend"));
+                        items.iter_mut().for_each(strip);
+                    }
+                }
+            }
+            Some("Prepend") => *value = Value::Null,
+            Some("Metaspace") => {
+                value["prepend_scheme"] = Value::from("never");
+                if value.get("add_prefix_space").is_some() {
+                    value["add_prefix_space"] = Value::from(false);
+                }
+            }
+            Some("ByteLevel") => value["add_prefix_space"] = Value::from(false),
+            _ => {}
+        }
+    }
+    let mut spec: Value = serde_json::from_slice(json).ok()?;
+    let object = spec.as_object_mut()?;
+    let mut changed = false;
+    for key in ["normalizer", "pre_tokenizer"] {
+        if let Some(part) = object.get_mut(key) {
+            let before = part.clone();
+            strip(part);
+            changed |= *part != before;
+        }
+    }
+    if changed {
+        serde_json::to_vec(&spec).ok()
+    } else {
+        None
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -288,5 +331,46 @@ mod tests {
         assert!((px[8] - (0.2 - 0.5) / 0.5).abs() < 1e-6);
         let big = image::RgbImage::from_pixel(8, 6, image::Rgb([255, 0, 51]));
         assert_eq!(p.pixels(&big), px);
+        // Per-channel mean and std that differ from each other: subtract the mean, then divide by the std.
+        let p = Preprocess {
+            size: (1, 1),
+            rescale: 1.0 / 255.0,
+            normalize: Some(([0.1, 0.2, 0.3], [0.5, 0.25, 0.125])),
+        };
+        let px = p.pixels(&image::RgbImage::from_pixel(1, 1, image::Rgb([255, 0, 51])));
+        let want = [(1.0 - 0.1) / 0.5, (0.0 - 0.2) / 0.25, (0.2 - 0.3) / 0.125];
+        for (c, (got, want)) in px.iter().zip(want).enumerate() {
+            assert!(
+                (got - want).abs() < 1e-5,
+                "channel {c}: {got} against {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_continuation_tokenizer_prepends_nothing() {
+        let spm = br#"{"normalizer": {"type": "Sequence", "normalizers": [{"type": "Prepend", "prepend": "\u2581"}, {"type": "Replace", "pattern": {"String": " "}, "content": "\u2581"}]}, "pre_tokenizer": null, "model": {}}"#;
+        let out: Value =
+            serde_json::from_slice(&continuation_tokenizer_json(spm).unwrap()).unwrap();
+        assert_eq!(
+            out["normalizer"]["normalizers"],
+            serde_json::json!([{"type": "Replace", "pattern": {"String": " "}, "content": "\u{2581}"}])
+        );
+        let meta = br#"{"normalizer": null, "pre_tokenizer": {"type": "Metaspace", "replacement": "\u2581", "prepend_scheme": "first", "split": false}}"#;
+        let out: Value =
+            serde_json::from_slice(&continuation_tokenizer_json(meta).unwrap()).unwrap();
+        assert_eq!(out["pre_tokenizer"]["prepend_scheme"], "never");
+        let byte_level = br#"{"pre_tokenizer": {"type": "Sequence", "pretokenizers": [{"type": "ByteLevel", "add_prefix_space": true}]}}"#;
+        let out: Value =
+            serde_json::from_slice(&continuation_tokenizer_json(byte_level).unwrap()).unwrap();
+        assert_eq!(
+            out["pre_tokenizer"]["pretokenizers"][0]["add_prefix_space"],
+            false
+        );
+        // Nothing to change, or not a tokenizer: the tokenizer is used as it is.
+        let plain = br#"{"normalizer": null, "pre_tokenizer": {"type": "ByteLevel", "add_prefix_space": false}}"#;
+        assert_eq!(continuation_tokenizer_json(plain), None);
+        assert_eq!(continuation_tokenizer_json(b"[1, 2]"), None);
+        assert_eq!(continuation_tokenizer_json(b"not json"), None);
     }
 }

@@ -73,6 +73,29 @@ fn fixed(spec: &TensorSpec, axis: usize) -> Option<usize> {
 fn check_vision(path: &Path, session: &Session) -> Result<(VisionLayout, Option<usize>), Error> {
     let g = Graph::new(path, session);
     let pixels = g.input(PIXELS)?;
+    // SmolVLM / Idefics3 exports split an image into tiles: refused here, before anything runs.
+    if let Some(other) = session
+        .inputs()
+        .iter()
+        .map(|o| o.name())
+        .find(|n| *n != pixels.name)
+    {
+        return Err(Error::unsupported(format!(
+            "{}: the vision encoder's input `{other}` is not one this backend feeds: it feeds `{}` alone \
+             (SmolVLM/Idefics3-style `pixel_attention_mask` and image tiles are not supported)",
+            path.display(),
+            pixels.name
+        )));
+    }
+    if pixels.shape.len() == 5 {
+        return Err(Error::unsupported(format!(
+            "{}: `{}` is {}, an axis of image tiles (SmolVLM/Idefics3): only one whole image [1, 3, H, W] \
+             per run is supported",
+            path.display(),
+            pixels.name,
+            shape_text(&pixels.shape)
+        )));
+    }
     g.expect(&pixels, TensorElementType::Float32, &[-1, 3, -1, -1])?;
     let features = g.output(FEATURES)?;
     if features.ty != TensorElementType::Float32 || !(2..=3).contains(&features.shape.len()) {

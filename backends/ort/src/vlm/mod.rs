@@ -7,6 +7,7 @@ mod session;
 
 use std::fmt;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use ambres_core::decoding::Vocabulary;
@@ -17,7 +18,9 @@ use ort::session::Session;
 use tokenizers::Tokenizer;
 
 use crate::runtime::{GraphOptimization, SessionSettings};
-use files::{ModelConfig, Preprocess, graph_path, read_json, special_token_text};
+use files::{
+    ModelConfig, Preprocess, continuation_tokenizer_json, graph_path, read_json, special_token_text,
+};
 use layout::Layout;
 pub use session::OrtVlmSession;
 use session::{ImageFeatures, KvState};
@@ -35,7 +38,7 @@ const DECODER: &str = "decoder_model_merged.onnx";
 /// ```no_run
 /// use ambres_ort::{GraphOptimization, OrtVlmBuilder};
 ///
-/// let model = OrtVlmBuilder::new("SmolVLM-256M-Instruct")
+/// let model = OrtVlmBuilder::new("models/my-vlm-onnx")
 ///     .with_threads(2)
 ///     .with_optimization(GraphOptimization::All)
 ///     .build()?;
@@ -124,7 +127,8 @@ impl OrtVlmBuilder {
     /// [`Error::ModelFile`] for a missing graph, tokenizer or preprocessor config, a graph ONNX Runtime cannot
     /// load, a missing input or output, a wrong element type or shape, widths that disagree, an image token
     /// that is not in the tokenizer, or no end-of-sequence token; [`Error::Unsupported`] for a graph input
-    /// this backend cannot feed (three-axis positions); [`Error::Config`] for bad settings or a template that
+    /// this backend cannot feed (three-axis positions; a vision encoder taking SmolVLM-style image tiles or a
+    /// `pixel_attention_mask`); [`Error::Config`] for bad settings or a template that
     /// does not render; also when no ONNX Runtime library is found.
     pub fn build(self) -> Result<OrtVlm> {
         if self.context_size == Some(0) {
@@ -167,6 +171,9 @@ impl OrtVlmBuilder {
                 format!("the tokenizers crate cannot read it: {e}"),
             )
         })?;
+        // Forced reply text is tokenized as a continuation (no `▁` or space put before it).
+        let reply_tokenizer = continuation_tokenizer_json(&tokenizer_json)
+            .and_then(|json| Tokenizer::from_bytes(&json).ok());
         let config = ModelConfig::read(dir)?;
         let tokenizer_config = read_json(dir, "tokenizer_config.json")?.unwrap_or_default();
         let token_text = |key: &str| special_token_text(&tokenizer_config, key).unwrap_or_default();
@@ -261,11 +268,13 @@ impl OrtVlmBuilder {
                 vision,
                 layout,
                 tokenizer,
+                reply_tokenizer,
                 template,
                 vocabulary: Arc::new(vocabulary),
                 context_size: self.context_size.or(config.max_positions),
                 reuse_kv_cache: self.reuse_kv_cache,
                 cache: Mutex::new(None),
+                decoder_runs: AtomicU64::new(0),
             }),
         })
     }
@@ -289,12 +298,17 @@ pub(crate) struct Shared {
     pub(crate) vision: Option<Vision>,
     pub(crate) layout: Layout,
     pub(crate) tokenizer: Tokenizer,
+    /// The tokenizer for text inside a reply, when it differs from `tokenizer` (see
+    /// [`continuation_tokenizer_json`]).
+    pub(crate) reply_tokenizer: Option<Tokenizer>,
     pub(crate) template: ChatTemplate,
     pub(crate) vocabulary: Arc<Vocabulary>,
     pub(crate) context_size: Option<usize>,
     pub(crate) reuse_kv_cache: bool,
     /// The KV cache left by the last finished session.
     pub(crate) cache: Mutex<Option<KvState>>,
+    /// How many times the decoder graph has run.
+    pub(crate) decoder_runs: AtomicU64,
 }
 
 /// An ONNX-exported VLM (or text model) over ONNX Runtime, ready to start sessions: a
@@ -387,6 +401,12 @@ impl OrtVlm {
         self.inner.encode(&text)
     }
 
+    /// How many times the decoder graph has run, over every session of this model and its clones (a
+    /// prompt is one run, each accepted token or batch of tokens one more).
+    pub fn decoder_runs(&self) -> u64 {
+        self.inner.decoder_runs.load(Ordering::Relaxed)
+    }
+
     /// Forgets the cached KV state, so the next session evaluates its prompt from scratch.
     pub fn clear_cache(&self) {
         if let Ok(mut cache) = self.inner.cache.lock() {
@@ -415,5 +435,12 @@ impl TokenModel for OrtVlm {
 
     fn start(&self, messages: &[Message]) -> Result<OrtVlmSession> {
         OrtVlmSession::start(Arc::clone(&self.inner), messages)
+    }
+
+    /// The tokenizer's ids for `text` as it continues a reply (no special tokens added, no `▁` or space
+    /// prepended), so core fast-forwards forced text in one [`OrtVlmSession`] decoder run; `None` when
+    /// the tokenizer fails or its tokens do not spell `text` byte for byte (special tokens, normalisation).
+    fn encode(&self, text: &str) -> Option<Vec<u32>> {
+        self.inner.encode_reply(text)
     }
 }

@@ -113,6 +113,17 @@ impl Shared {
             .map_err(|e| Error::model(BACKEND, format!("the tokenizer failed: {e}")))
     }
 
+    /// `text` tokenized as the continuation of a reply, when its tokens spell it exactly.
+    pub(crate) fn encode_reply(&self, text: &str) -> Option<Vec<u32>> {
+        let tokenizer = self.reply_tokenizer.as_ref().unwrap_or(&self.tokenizer);
+        let ids = tokenizer.encode(text, false).ok()?.get_ids().to_vec();
+        let mut spelled = Vec::with_capacity(text.len());
+        for &id in &ids {
+            spelled.extend_from_slice(self.vocabulary.token_bytes(id)?);
+        }
+        (spelled == text.as_bytes()).then_some(ids)
+    }
+
     fn prompt(&self, messages: &[Message]) -> Result<Prompt> {
         let images: Vec<&Arc<Observation>> = messages.iter().flat_map(Message::images).collect();
         if !images.is_empty() && self.vision.is_none() {
@@ -409,6 +420,9 @@ impl OrtVlmSession {
         let mut outputs = session
             .run(inputs)
             .map_err(|e| ort_error(format!("the decoder failed: {e}"), e))?;
+        shared
+            .decoder_runs
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let (shape, logits) = outputs
             .get(&d.logits)
             .ok_or_else(|| Error::model(BACKEND, format!("the decoder gave no `{}`", d.logits)))?
@@ -456,7 +470,17 @@ impl TokenSession for OrtVlmSession {
     }
 
     fn accept(&mut self, token: u32) -> Result<()> {
-        if token as usize >= self.logits.len() {
+        self.accept_many(&[token])
+    }
+
+    /// All of `tokens` in one embedding run and one decoder run (the merged decoder takes them with the
+    /// past), as many [`TokenSession::accept`] calls would give up to float rounding. Nothing is run for
+    /// none; a token outside the logits is an [`Error::Model`] before anything runs.
+    fn accept_many(&mut self, tokens: &[u32]) -> Result<()> {
+        if tokens.is_empty() {
+            return Ok(());
+        }
+        if let Some(&token) = tokens.iter().find(|&&t| t as usize >= self.logits.len()) {
             return Err(Error::model(
                 BACKEND,
                 format!(
@@ -465,8 +489,8 @@ impl TokenSession for OrtVlmSession {
                 ),
             ));
         }
-        let embeds = self.shared.embed(&[token])?;
-        self.step(embeds, vec![Item::Token(token)])
+        let embeds = self.shared.embed(tokens)?;
+        self.step(embeds, tokens.iter().map(|&t| Item::Token(t)).collect())
     }
 }
 
