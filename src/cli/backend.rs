@@ -64,8 +64,9 @@ pub struct BackendArgs {
     #[arg(long, value_name = "FILE")]
     pub annotation: Option<PathBuf>,
 
-    /// llama-cpp, candle: the GGUF language model to run; ort: the model folder in the ONNX export layout
-    /// (onnx/vision_encoder.onnx, embed_tokens.onnx, decoder_model_merged.onnx, tokenizer.json, configs).
+    /// llama-cpp, candle: the GGUF language model to run (candle also: a LLaVA-1.5 folder in the llava-hf
+    /// layout); ort: the model folder in the ONNX export layout (onnx/vision_encoder.onnx, embed_tokens.onnx,
+    /// decoder_model_merged.onnx, tokenizer.json, configs).
     #[cfg(any(feature = "llama-cpp", feature = "candle", feature = "ort"))]
     #[arg(long, value_name = "PATH")]
     pub model: Option<PathBuf>,
@@ -348,19 +349,34 @@ mod llama_cpp {
 mod candle {
     use std::sync::Arc;
 
-    use ambres::candle::CandleBuilder;
+    use ambres::candle::{CandleBuilder, LlavaBuilder};
     use ambres::model::Vlm;
 
     use super::{BackendArgs, CliError, DEFAULT_CTX};
 
-    /// A GGUF text model loaded with candle, in core's guided-decoding loop.
+    /// A GGUF text model, or a LLaVA-1.5 llava-hf folder (`--model DIR`), loaded with candle, in core's
+    /// guided-decoding loop.
     pub fn build(args: &BackendArgs) -> Result<Arc<dyn Vlm>, CliError> {
         let model = args.model.as_ref().ok_or_else(|| {
             CliError::refused(ambres::Error::config(
                 "the candle backend needs --model FILE.gguf (and --tokenizer tokenizer.json for \
-                 SentencePiece models)",
+                 SentencePiece models) or --model DIR, a LLaVA-1.5 folder in the llava-hf layout",
             ))
         })?;
+        if model.is_dir() {
+            if args.tokenizer.is_some() {
+                return Err(CliError::refused(ambres::Error::config(
+                    "--tokenizer is for GGUF models; a llava-hf folder has its own tokenizer.json",
+                )));
+            }
+            // Without --ctx the folder's max_position_embeddings is the context.
+            let mut builder = LlavaBuilder::new(model);
+            if let Some(ctx) = args.ctx {
+                builder = builder.with_context_size(ctx as usize);
+            }
+            let model = builder.build().map_err(CliError::refused)?;
+            return Ok(Arc::new(model.into_vlm()));
+        }
         let mut builder =
             CandleBuilder::new(model).with_context_size(args.ctx.unwrap_or(DEFAULT_CTX) as usize);
         if let Some(tokenizer) = &args.tokenizer {

@@ -1,7 +1,7 @@
 //! The locate step's options shared by `ask`, `demo` and `eval`: `--segmenter NAME` (a small registry of
 //! the segmenters compiled in) and `--pointing FORMAT` (overrides the guess from the model's name).
 
-#[cfg(feature = "ort")]
+#[cfg(any(feature = "ort", feature = "candle"))]
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -14,9 +14,9 @@ use super::CliError;
 #[derive(Debug, Clone, clap::Args)]
 pub struct LocateArgs {
     /// Segmenter for the located objects' masks: `none`, `mock` (the scene's own instance masks; needs
-    /// an annotated scene, as `demo` and `eval` have), and with the ort backend compiled in `sam2`
-    /// (`--sam2-encoder`, `--sam2-decoder`) and `dinov2` (`--dinov2-model`). Default: `mock` for `demo`,
-    /// `none` otherwise.
+    /// an annotated scene, as `demo` and `eval` have), with the ort backend compiled in `sam2`
+    /// (`--sam2-encoder`, `--sam2-decoder`) and `dinov2` (`--dinov2-model`), with the candle backend `sam`
+    /// (`--sam-weights`). Default: `mock` for `demo`, `none` otherwise.
     #[arg(long, value_name = "NAME")]
     pub segmenter: Option<String>,
 
@@ -36,6 +36,11 @@ pub struct LocateArgs {
     #[arg(long, value_name = "ONNX")]
     pub dinov2_model: Option<PathBuf>,
 
+    /// sam: a SAM (ViT) or MobileSAM (TinyViT) checkpoint as safetensors, in the official key naming.
+    #[cfg(feature = "candle")]
+    #[arg(long, value_name = "SAFETENSORS")]
+    pub sam_weights: Option<PathBuf>,
+
     /// Pointing format of the model: molmo, molmo2, qwen2.5-vl, qwen3-vl, normalized or json (default:
     /// guessed from the model's name; see the README's table).
     #[arg(long, value_name = "FORMAT", value_parser = parse_pointing)]
@@ -54,6 +59,9 @@ pub fn segmenter_names() -> Vec<&'static str> {
     }
     if cfg!(feature = "ort") {
         names.extend(["sam2", "dinov2"]);
+    }
+    if cfg!(feature = "candle") {
+        names.push("sam");
     }
     names
 }
@@ -80,6 +88,8 @@ impl LocateArgs {
         }
         #[cfg(feature = "ort")]
         self.check_ort_files(name)?;
+        #[cfg(feature = "candle")]
+        self.check_sam_weights(name)?;
         Ok(())
     }
 
@@ -118,8 +128,34 @@ impl LocateArgs {
                     .map_err(CliError::refused)?;
                 Ok(Some(Arc::new(dino)))
             }
+            #[cfg(feature = "candle")]
+            "sam" => {
+                // `check` refused a missing --sam-weights.
+                let weights = self.sam_weights.clone().unwrap_or_default();
+                let sam = ambres::candle::SamBuilder::new(weights)
+                    .build()
+                    .map_err(CliError::refused)?;
+                Ok(Some(Arc::new(sam)))
+            }
             // `check` let only the names of `segmenter_names` through: `none` is left.
             _ => Ok(None),
+        }
+    }
+
+    /// `--sam-weights`: given (and a file) exactly when the segmenter is `sam`.
+    #[cfg(feature = "candle")]
+    fn check_sam_weights(&self, name: &str) -> Result<(), CliError> {
+        match (&self.sam_weights, name) {
+            (Some(_), other) if other != "sam" => Err(CliError::refused(anyhow::anyhow!(
+                "--sam-weights is read by --segmenter sam, not by --segmenter {other}"
+            ))),
+            (None, "sam") => Err(CliError::refused(anyhow::anyhow!(
+                "--segmenter sam needs --sam-weights FILE.safetensors"
+            ))),
+            (Some(path), _) if !path.is_file() => Err(CliError::refused(
+                ambres::Error::model_file(path, "--sam-weights: no such checkpoint"),
+            )),
+            _ => Ok(()),
         }
     }
 
