@@ -36,7 +36,6 @@ const ANNOTATIONS: &[&str] = &[
 /// that the compiler does not enforce (except in the no-op forms [`classify`] lets through): refused even
 /// when unknown keywords are ignored.
 const UNSUPPORTED: &[&str] = &[
-    "not",
     "if",
     "then",
     "else",
@@ -85,6 +84,7 @@ pub(super) fn classify(
         | "required"
         | "additionalProperties"
         | "patternProperties"
+        | "not"
         | "items"
         | "prefixItems"
         | "minItems"
@@ -270,10 +270,8 @@ mod tests {
             super::classify(&schema, "x-custom", &json!(1), true),
             KeywordKind::Unsupported
         );
-        assert_eq!(
-            classify(&schema, "not", &json!({})),
-            KeywordKind::Unsupported
-        );
+        // `not` is compiled where decidable (refused by the normalizer otherwise).
+        assert_eq!(classify(&schema, "not", &json!({})), KeywordKind::Supported);
         assert_eq!(
             classify(&schema, "title", &json!("t")),
             KeywordKind::Ignored

@@ -74,7 +74,15 @@ impl TypeSet {
     pub fn is_empty(self) -> bool {
         self.0 == 0
     }
+
+    /// The types not in `self`.
+    pub fn complement(self) -> TypeSet {
+        TypeSet(Self::ALL.0 & !self.0)
+    }
 }
+
+/// The schema `false`, for properties a `not` forbids.
+static FALSE: Value = Value::Bool(false);
 
 /// A subschema to normalise later, with the `$ref` targets expanded on the way to it.
 #[derive(Clone, Debug)]
@@ -420,6 +428,16 @@ impl<'a> Norm<'a> {
     }
 }
 
+/// Pushes the schema that allows only `values` (`enum`, `const`). Out of line: see
+/// [`Compiler::push_normalized`].
+#[inline(never)]
+fn push_values<'a>(applied: &mut Vec<Norm<'a>>, values: Vec<&'a Value>) {
+    applied.push(Norm {
+        values: Some(values),
+        ..Norm::any()
+    });
+}
+
 /// The `patternProperties` keyword `value` (at pointer `at`) of schema `s`. Out of line: normalizing
 /// recurses once per nesting level, so its frame stays small.
 #[inline(never)]
@@ -447,6 +465,99 @@ fn min_option(a: Option<u64>, b: Option<u64>) -> Option<u64> {
 }
 
 impl<'a> Compiler<'a> {
+    /// The schema `not: value` (at pointer `at`, in schema `s`), where it is decidable here: `true`/`false`,
+    /// `{}` (only annotations), `type` alone (the other types; without `integer`, numbers are left out, a
+    /// narrowing), `required` of one name alone (an object
+    /// without that key), and `anyOf` of such schemas (each negated, all of them). Anything else is
+    /// refused with `not` at `s`. Out of line: normalizing recurses once per nesting level.
+    #[inline(never)]
+    fn push_negation(
+        &mut self,
+        s: &SRef<'a>,
+        value: &'a Value,
+        at: String,
+        applied: &mut Vec<Norm<'a>>,
+    ) -> Result<()> {
+        let negated = self.negation(s, value, at)?;
+        applied.push(negated);
+        Ok(())
+    }
+
+    /// Normalizes `s` onto `applied`. Out of line (and pushing rather than returning) so that the
+    /// normalizer's own frame, one per nesting level, holds no `Norm` temporary.
+    #[inline(never)]
+    fn push_normalized(&mut self, s: &SRef<'a>, applied: &mut Vec<Norm<'a>>) -> Result<()> {
+        let norm = self.normalize(s)?;
+        applied.push(norm);
+        Ok(())
+    }
+
+    /// See [`Compiler::push_negation`].
+    fn negation(&mut self, s: &SRef<'a>, value: &'a Value, at: String) -> Result<Norm<'a>> {
+        let refuse = || unsupported("not", &s.pointer);
+        let map = match value {
+            Value::Bool(true) => return Ok(Norm::none()),
+            Value::Bool(false) => return Ok(Norm::any()),
+            Value::Object(map) => map,
+            _ => return Err(invalid(&at, "a schema must be an object or a boolean")),
+        };
+        let strict = self.options.strict_keywords;
+        let keys: Vec<&str> = map
+            .iter()
+            .filter(|(k, v)| classify(map, k, v, strict) != KeywordKind::Ignored)
+            .map(|(k, _)| k.as_str())
+            .collect();
+        let inner = |key: &str| push_pointer(&at, key);
+        match keys.as_slice() {
+            [] => Ok(Norm::none()),
+            ["type"] => {
+                let mut types = parse_type(&map["type"], &inner("type"))?.complement();
+                // Numbers with a fraction but no integers: the number regexes cannot tell them apart, so
+                // numbers are left out (a narrowing).
+                if types.intersects(TypeSet::FRACTION) && !types.intersects(TypeSet::INTEGER) {
+                    types = types.and(TypeSet::FRACTION.complement());
+                }
+                Ok(Norm {
+                    types,
+                    ..Norm::any()
+                })
+            }
+            ["required"] => {
+                let names = map["required"]
+                    .as_array()
+                    .ok_or_else(|| invalid(inner("required"), "expected an array"))?;
+                match names.as_slice() {
+                    // Every value has no required keys: `not` of it holds for none.
+                    [] => Ok(Norm::none()),
+                    [name] => {
+                        let name = name
+                            .as_str()
+                            .ok_or_else(|| invalid(inner("required"), "expected strings"))?;
+                        Ok(Norm {
+                            types: TypeSet::OBJECT,
+                            props: vec![(name, vec![s.child(&FALSE, inner("required"))])],
+                            ..Norm::any()
+                        })
+                    }
+                    _ => Err(refuse()),
+                }
+            }
+            ["anyOf"] => {
+                let mut out = Norm::any();
+                for (i, branch) in schema_array(&map["anyOf"], &inner("anyOf"))?
+                    .iter()
+                    .enumerate()
+                {
+                    let at = push_pointer(&inner("anyOf"), &i.to_string());
+                    let negated = self.negation(s, branch, at).map_err(|_| refuse())?;
+                    out = out.merge(negated);
+                }
+                Ok(out)
+            }
+            _ => Err(refuse()),
+        }
+    }
+
     /// Normalises a conjunction (empty: `true`).
     pub(super) fn normalize_conj(&mut self, conj: &[SRef<'a>]) -> Result<Norm<'a>> {
         let mut norm = Norm::any();
@@ -505,15 +616,9 @@ impl<'a> Compiler<'a> {
                     let values = value
                         .as_array()
                         .ok_or_else(|| invalid(at(key), "expected an array"))?;
-                    applied.push(Norm {
-                        values: Some(values.iter().collect()),
-                        ..Norm::any()
-                    });
+                    push_values(&mut applied, values.iter().collect());
                 }
-                "const" => applied.push(Norm {
-                    values: Some(vec![value]),
-                    ..Norm::any()
-                }),
+                "const" => push_values(&mut applied, vec![value]),
                 "properties" => {
                     let members = value
                         .as_object()
@@ -649,15 +754,15 @@ impl<'a> Compiler<'a> {
                         chain: Rc::new(chain),
                         level_start: s.level_start,
                     };
-                    applied.push(self.normalize(&sub)?);
+                    self.push_normalized(&sub, &mut applied)?;
                 }
                 "allOf" => {
                     for (i, sub) in schema_array(value, &at(key))?.iter().enumerate() {
-                        applied.push(self.normalize(
-                            &s.same_level(sub, push_pointer(&at(key), &i.to_string())),
-                        )?);
+                        let sub = s.same_level(sub, push_pointer(&at(key), &i.to_string()));
+                        self.push_normalized(&sub, &mut applied)?;
                     }
                 }
+                "not" => self.push_negation(&s, value, at(key), &mut applied)?,
                 "anyOf" | "oneOf" => {
                     let branches: Vec<SRef<'a>> = schema_array(value, &at(key))?
                         .iter()

@@ -415,7 +415,7 @@ fn the_ambres_schemas_compile() {
 fn refuses_keywords_that_change_validity() {
     for (keyword, value) in [
         ("uniqueItems", json!(true)),
-        ("not", json!({})),
+        ("not", json!({"minimum": 3})),
         ("multipleOf", json!(3)),
         ("contains", json!({})),
         ("propertyNames", json!({"maxLength": 2})),
@@ -1046,6 +1046,13 @@ fn pattern_properties_never_accept_an_invalid_object() {
         json!({"properties": {"é": {}}, "patternProperties": {"\\w": {"type": "integer"}}, "additionalProperties": {"type": "null"}}),
         &[r#"{"é":1}"#],
     );
+    // `\s` reads U+FEFF as a space in ECMA-262 but not in Unicode: a name holding it must satisfy the
+    // pattern's schema too, whichever reading the validator takes.
+    let schema =
+        json!({"properties": {"a\u{feff}": {}}, "patternProperties": {"\\s": {"type": "integer"}}});
+    let check = checker(schema.clone());
+    assert!(check("{\"a\u{feff}\":1}"));
+    assert!(!check("{\"a\u{feff}\":\"s\"}"), "{schema}");
 }
 
 #[test]
@@ -1060,4 +1067,72 @@ fn pattern_properties_merged_with_other_object_keywords_are_refused() {
         "patternProperties",
         "/patternProperties/(?=x)",
     );
+}
+
+#[test]
+fn decidable_not_is_exact_against_the_oracle() {
+    let values = [
+        "null",
+        "true",
+        "1",
+        "-3",
+        "1.5",
+        r#""s""#,
+        "[]",
+        "[1]",
+        "{}",
+        r#"{"a":1}"#,
+        r#"{"b":1}"#,
+        r#"{"a":1,"b":2}"#,
+    ];
+    for not in [
+        json!(true),
+        json!(false),
+        json!({}),
+        json!({"description": "annotations only"}),
+        json!({"type": "string"}),
+        json!({"type": ["integer", "null"]}),
+        json!({"type": "number"}),
+        json!({"required": ["a"]}),
+        json!({"required": []}),
+        json!({"anyOf": [{"required": ["a"]}, {"required": ["b"]}]}),
+        json!({"anyOf": [{"type": "object"}, {"type": "array"}]}),
+    ] {
+        for schema in [
+            json!({"not": not}),
+            json!({"type": "object", "properties": {"a": {"type": "integer"}, "b": {}}, "not": not}),
+        ] {
+            let oracle = jsonschema::validator_for(&schema).unwrap();
+            let check = match super::schema_to_regex(&schema, &SchemaOptions::default()) {
+                Ok(_) => checker(schema.clone()),
+                // No value at all: nothing may be valid.
+                Err(Error::InvalidSchema { .. }) => {
+                    for text in values {
+                        let value = serde_json::from_str(text).unwrap();
+                        assert!(!oracle.is_valid(&value), "{schema} refused, {text} valid");
+                    }
+                    continue;
+                }
+                Err(e) => panic!("{schema}: {e:?}"),
+            };
+            for text in values {
+                let valid = oracle.is_valid(&serde_json::from_str(text).unwrap());
+                // The one narrowing: `not` an integer type leaves numbers out.
+                let narrowed = text == "1.5" && not["type"].to_string().contains("integer");
+                if narrowed {
+                    assert!(!check(text), "{schema} on {text}");
+                } else {
+                    assert_eq!(check(text), valid, "{schema} on {text}");
+                }
+            }
+        }
+    }
+    for undecidable in [
+        json!({"minimum": 3}),
+        json!({"required": ["a", "b"]}),
+        json!({"type": "string", "maxLength": 2}),
+        json!({"anyOf": [{"required": ["a"]}, {"minimum": 1}]}),
+    ] {
+        unsupported_at(json!({"not": undecidable}), "not", "");
+    }
 }
