@@ -183,3 +183,37 @@ mod conformance {
 
     ambres_test_support::segmenter_conformance!(make);
 }
+
+/// MobileSAM: TinyViT-5M's sizes are fixed in candle-transformers (about 9 M parameters with SAM's 256-wide
+/// decoder), too large for a fixture, so this test writes a random checkpoint with the names the modules ask
+/// for (candle-nn's `VarMap`; the same names as MobileSAM's released weights) and checks that the loader
+/// finds the TinyViT encoder and that the whole predictor runs on it. Slow for a unit of this suite (the
+/// encoder always takes 1024x1024: 47 s measured at load 9.5, most of it the one encoding).
+#[test]
+fn a_mobile_sam_checkpoint_loads_and_segments() {
+    use candle_nn::{VarBuilder, VarMap};
+    use candle_transformers::models::segment_anything::{
+        mask_decoder::MaskDecoder, prompt_encoder::PromptEncoder, tiny_vit::tiny_vit_5m,
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("mobile-sam.safetensors");
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &Device::Cpu);
+    tiny_vit_5m(vb.pp("image_encoder")).unwrap();
+    PromptEncoder::new(256, (64, 64), (1024, 1024), 16, vb.pp("prompt_encoder")).unwrap();
+    MaskDecoder::new(256, 3, 3, 256, vb.pp("mask_decoder")).unwrap();
+    varmap.save(&path).unwrap();
+    let sam = SamBuilder::new(&path).build().unwrap();
+    assert_eq!(sam.input_size(), 1024);
+    assert_eq!(
+        ambres_core::roles::Segmenter::name(&sam),
+        "candle:mobile-sam"
+    );
+    let image = scene(40, 30, 0);
+    let at = |x, y| SegmentPrompt::new().with_foreground(Point::new(x, y));
+    let masks = block_on(sam.segment_checked(&image, &at(10.0, 10.0))).unwrap();
+    assert_eq!(masks.len(), 3);
+    assert!(masks.iter().all(|m| m.mask().bits().len() == 40 * 30));
+    block_on(sam.segment_checked(&image, &at(30.0, 20.0))).unwrap();
+    assert_eq!((sam.encoder_runs(), sam.decoder_runs()), (1, 2));
+}
