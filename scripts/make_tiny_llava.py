@@ -18,7 +18,8 @@ whose weights are random (seeded, so the files are byte-for-byte reproducible wi
   preprocess-input.png        a seeded 45x37 random RGB image (not square: exercises resize and crop)
   preprocess-expected.safetensors   its `pixel_values` [1, 3, 32, 32] as the reference preprocessing computes
                               them (PIL bicubic resize of the shortest edge, centre crop, rescale, normalize, the
-                              steps of transformers' CLIPImageProcessor)
+                              steps of transformers' CLIPImageProcessor), and `bilinear_256x210` [210, 256, 3]:
+                              PIL's bilinear resize to 256x210 (SAM's ResizeLongestSide for a 256 input)
 
 Key and tensor names follow llama.cpp's `tools/mtmd/clip-impl.h` and `src/llama-arch.cpp`. The safetensors
 copy renames them to llava-hf's and undoes llama.cpp's rotary permutation of the query and key rows, as
@@ -391,8 +392,11 @@ def write_preprocess_reference(out_dir: Path, seed: int) -> None:
     crop = resized[top:top + IMAGE_SIZE, left:left + IMAGE_SIZE]
     values = (crop.astype(np.float64) * (1 / 255)).astype(np.float32)
     values = (values - np.array(CLIP_MEAN, dtype=np.float32)) / np.array(CLIP_STD, dtype=np.float32)
+    # SAM's ResizeLongestSide on a 256 input: PIL bilinear to 256x210 (the values, 0-255, as F32).
+    sam = np.asarray(image.resize((256, 210), resample=Image.BILINEAR, reducing_gap=None)).astype(np.float32)
     write_safetensors(out_dir / "preprocess-expected.safetensors",
-                      {"pixel_values": values.transpose(2, 0, 1)[None].astype(np.float32)})
+                      {"pixel_values": values.transpose(2, 0, 1)[None].astype(np.float32),
+                       "bilinear_256x210": sam})
 
 
 def write_unknown_arch(out: Path) -> None:

@@ -17,7 +17,7 @@ tiny_files=(
   "tiny-llava-hf/tokenizer.json 839cdcf018de02d689a90b7f2e841ad5c71a88872760feb177c180fc966caeb8"
   "tiny-llava-hf/tokenizer_config.json 4747cfaa8732810b06b570be732bc7d0a92d79e0a254fb4a36a415d702ae1ef6"
   "preprocess-input.png 6bcb16e693d00aeb388024afcb309bcf334e5af9337dd810017b8391b511110d"
-  "preprocess-expected.safetensors a05dd776c5e00d84226cb37ca1ac36e61d00d0cd75a46af50fad783d5b621c6d"
+  "preprocess-expected.safetensors aa110b3c9fbfba5663ef396c6200ed8c87e8d4e3d0b320ba0a29bc418dcc6fd9"
 )
 tiny_pins=(gguf==0.19.0 numpy==2.4.6 pillow==13.0.0)
 venv_generate "the tiny random LLaVA pair" "$tiny_dir" tiny_files tiny_pins \

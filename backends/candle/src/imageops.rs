@@ -135,4 +135,34 @@ mod tests {
             assert!(out.pixels().all(|p| p.0 == [200, 17, 0]), "{filter:?}");
         }
     }
+
+    /// Bit-identical to PIL on a real case: the fixture's random 45x37 image resized by PIL's bilinear to
+    /// 256x210 (SAM's `ResizeLongestSide` for a 256 input: upsampling), and by its bicubic to 38x32 (the
+    /// LLaVA test's shortest-edge resize: downsampling with antialiasing) through the LLaVA pixel test.
+    #[test]
+    fn bilinear_matches_pil_on_the_fixture_image() {
+        let (Some(input), Some(expected)) = (
+            ambres_test_support::fixture("models/tiny-llava/preprocess-input.png"),
+            ambres_test_support::fixture("models/tiny-llava/preprocess-expected.safetensors"),
+        ) else {
+            return;
+        };
+        let image = image::open(input).unwrap().to_rgb8();
+        let ours = resample(&image, 256, 210, Filter::Bilinear);
+        let reference = candle_core::safetensors::load(expected, &candle_core::Device::Cpu)
+            .unwrap()["bilinear_256x210"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let ours: Vec<f32> = ours.as_raw().iter().map(|&v| f32::from(v)).collect();
+        assert_eq!(ours.len(), reference.len());
+        let differing = ours.iter().zip(&reference).filter(|(a, b)| a != b).count();
+        assert_eq!(
+            differing,
+            0,
+            "{differing} of {} values differ from PIL's",
+            ours.len()
+        );
+    }
 }
