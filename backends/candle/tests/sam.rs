@@ -217,3 +217,48 @@ fn a_mobile_sam_checkpoint_loads_and_segments() {
     block_on(sam.segment_checked(&image, &at(30.0, 20.0))).unwrap();
     assert_eq!((sam.encoder_runs(), sam.decoder_runs()), (1, 2));
 }
+
+/// Prompt coordinates are scaled into the encoder's frame: two plain images of the same colour, 128x64 and
+/// 256x128, reach the encoder as the same 256x128 picture, so a point at (30, 20) on the small one and at
+/// (60, 40) on the large one must give the decoder the same input and the same scores, and a point moved on
+/// one of them must not.
+#[test]
+fn points_are_scaled_into_the_encoders_frame() {
+    let path = require_fixture!(TINY);
+    let sam = SamBuilder::new(&path).build().unwrap();
+    let plain = |w, h| {
+        Arc::new(
+            Observation::new(image::RgbImage::from_pixel(w, h, image::Rgb([200, 17, 0]))).unwrap(),
+        )
+    };
+    let (small, large) = (plain(128, 64), plain(256, 128));
+    let scores = |image: &Arc<Observation>, x: f32, y: f32| -> Vec<f32> {
+        let prompt = SegmentPrompt::new().with_foreground(Point::new(x, y));
+        block_on(sam.segment_checked(image, &prompt))
+            .unwrap()
+            .iter()
+            .map(|m| m.score())
+            .collect()
+    };
+    let a = scores(&small, 30.0, 20.0);
+    assert_eq!(
+        a,
+        scores(&large, 60.0, 40.0),
+        "the same point in the encoder's frame"
+    );
+    assert_ne!(a, scores(&large, 40.0, 60.0), "x and y are not swapped");
+    assert_ne!(
+        a,
+        scores(&large, 30.0, 20.0),
+        "the small image's point is scaled by 2"
+    );
+    let boxed = |image: &Arc<Observation>, b: [f32; 4]| {
+        let prompt = SegmentPrompt::new().with_box(PixelBox::new(b[0], b[1], b[2], b[3]).unwrap());
+        block_on(sam.segment_checked(image, &prompt)).unwrap()[0].score()
+    };
+    assert_eq!(
+        boxed(&small, [10.0, 5.0, 50.0, 30.0]),
+        boxed(&large, [20.0, 10.0, 100.0, 60.0]),
+        "boxes too"
+    );
+}
