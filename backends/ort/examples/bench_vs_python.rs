@@ -15,20 +15,20 @@
 //!   normalisation, the graph, feature normalisation and the click-to-mask step); Python's is its resize
 //!   (bilinear, numpy), normalisation and the graph; it has no click-to-mask step, so the ratio charges all of
 //!   ours against us. Also timed: the graph alone on both sides (our session from
-//!   `SessionSettings::open`), and what our first object costs beyond the graph, with the part of it that the
-//!   click-to-mask step takes (a cached second object).
+//!   `SessionSettings::open`) and our click-to-mask step alone (a cached second object).
 //!
 //! Sessions on both sides: one per graph, THREADS intra-op threads, one inter-op thread, everything else ONNX
 //! Runtime's defaults (all graph optimisations, memory pattern and CPU arena on, intra-op threads spinning
 //! after a run). One session per graph matters on a small machine: a second session that starts while the
-//! first one's threads still spin waits for the cores (with three DINOv2 sessions, ours measured 0.78–0.88 of
-//! Python's speed here; with spinning off, 1.04). Phases run in turn (SAM2, DINOv2, the DINOv2 graph alone);
+//! first one's threads still spin waits for the cores (with seven sessions taking turns, two SAM2 segmenters
+//! and three DINOv2 sessions, ours ran DINOv2 at 0.78–0.88 of Python's speed here; with spinning off
+//! (`SessionSettings::with_spinning(false)`), 1.04). Phases run in turn (SAM2, DINOv2, the DINOv2 graph alone);
 //! within each, Python runs as a server that times one image per request, the two sides alternate image by
 //! image and so does which side goes first, so a machine load that changes during the run weighs on both
 //! alike. Round 0 of each phase warms up and is not counted. The first object on an image is on a fresh
 //! observation (one pixel changed per round, so its id is new to the cache).
-//! Ratios are Python's time over ours: at least 0.95 means our pre/post-processing costs nothing that
-//! matters.
+//! Ratios are Python's time over ours, the median of the ratios of samples taken side by side (the same
+//! image, one after the other): at least 0.95 means our pre/post-processing costs nothing that matters.
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
@@ -243,50 +243,60 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     ask_python("quit").ok();
+    let (sam2_first_c, sam2_second_c) = (sam2_first.clone(), sam2_second.clone());
     server.wait()?;
     std::fs::remove_dir_all(&work)?;
 
-    let (s1, s2, d1, d2, dg) = (
-        median(sam2_first),
-        median(sam2_second),
-        median(dino_first),
-        median(dino_second),
-        median(graph),
-    );
+    // Each of our samples sits next to Python's for the same image: the median of those pairs' ratios is
+    // the least disturbed by a machine load that changes between images.
+    let paired = |ours: &[f64], python: &[f64]| {
+        median(python.iter().zip(ours).map(|(p, o)| p / o).collect())
+    };
     println!(
         "threads {threads}, {rounds} rounds x {IMAGES} images of {WIDTH}x{HEIGHT}; median ms per mask"
     );
-    println!("| segmenter | ours | Python onnxruntime | Python / ours |");
+    println!("| segmenter | ours | Python onnxruntime | Python / ours (median of paired ratios) |");
     println!("|---|---:|---:|---:|");
-    let row = |name: &str, ours: f64, python: f64| {
+    let row = |name: &str, ours: &[f64], python: &[f64]| {
         println!(
-            "| {name} | {ours:.1} | {python:.1} | {:.3} |",
-            python / ours
+            "| {name} | {:.1} | {:.1} | {:.3} |",
+            median(ours.to_vec()),
+            median(python.to_vec()),
+            paired(ours, python)
         )
     };
     row(
         "SAM2 tiny, first object (encoder + decoder)",
-        s1,
-        median(py_sam2_first),
+        &sam2_first,
+        &py_sam2_first,
     );
     row(
         "SAM2 tiny, second object (cached embedding)",
-        s2,
-        median(py_sam2_second),
+        &sam2_second,
+        &py_sam2_second,
     );
     row(
         "DINOv2 ViT-S/14, first object (ours: + click-to-mask)",
-        d1,
-        median(py_dino),
+        &dino_first,
+        &py_dino,
     );
-    row("DINOv2 ViT-S/14, the graph alone", dg, median(py_graph));
-    println!(
-        "DINOv2, ours beyond the graph (first object minus the graph alone; medians of separate series, so \
-         noisy): {:.1} ms, of which the click-to-mask step (a cached second object) {d2:.1} ms",
-        d1 - dg
+    row("DINOv2 ViT-S/14, the graph alone", &graph, &py_graph);
+    let (s1, s2, d1, d2, dg) = (
+        median(sam2_first),
+        median(sam2_second),
+        median(dino_first.clone()),
+        median(dino_second.clone()),
+        median(graph),
     );
     println!(
-        "cached-embedding speed-up for a second object: SAM2 {:.1}x, DINOv2 {:.1}x",
+        "DINOv2, ours: the graph alone {dg:.1} ms (another phase, so another machine load than the first \
+         objects'), the click-to-mask step (a cached second object) {d2:.1} ms"
+    );
+    println!(
+        "cached-embedding speed-up for a second object (median of paired ratios): SAM2 {:.1}x, DINOv2 {:.1}x \
+         (medians {:.1}x, {:.1}x)",
+        paired(&sam2_second_c, &sam2_first_c),
+        paired(&dino_second, &dino_first),
         s1 / s2,
         d1 / d2
     );

@@ -69,11 +69,12 @@ pub struct SessionSettings {
     library: Option<PathBuf>,
     threads: Option<usize>,
     optimization: GraphOptimization,
+    spinning: Option<bool>,
 }
 
 impl SessionSettings {
     /// Defaults: the library from `$ORT_DYLIB_PATH` or the fixtures, ONNX Runtime's own thread count (the
-    /// physical cores), every graph optimisation.
+    /// physical cores), every graph optimisation, ONNX Runtime's thread spinning.
     pub fn new() -> Self {
         SessionSettings::default()
     }
@@ -93,6 +94,15 @@ impl SessionSettings {
     /// The graph optimisation level.
     pub fn with_optimization(mut self, optimization: GraphOptimization) -> Self {
         self.optimization = optimization;
+        self
+    }
+
+    /// Whether a session's threads keep spinning for a while after a run, waiting for the next one
+    /// (default: ONNX Runtime's, which spins). Turning it off helps when several sessions run one after
+    /// another on few cores (a VLM's three graphs, then a segmenter): the next session's threads then do not
+    /// wait for cores that the previous session's threads are spinning on.
+    pub fn with_spinning(mut self, spinning: bool) -> Self {
+        self.spinning = Some(spinning);
         self
     }
 
@@ -138,6 +148,13 @@ impl SessionSettings {
                 .map_err(|e| fail("cannot set the thread count", e.into()))?
                 .with_inter_threads(1)
                 .map_err(|e| fail("cannot set the thread count", e.into()))?;
+        }
+        if let Some(spinning) = self.spinning {
+            builder = builder
+                .with_intra_op_spinning(spinning)
+                .map_err(|e| fail("cannot set thread spinning", e.into()))?
+                .with_inter_op_spinning(spinning)
+                .map_err(|e| fail("cannot set thread spinning", e.into()))?;
         }
         builder.commit_from_file(path).map_err(|e| {
             Error::model_file(

@@ -58,7 +58,14 @@ fn masks_and_scores_match_the_python_reference() {
     let cases = reference["cases"].as_array().unwrap();
     assert!(cases.len() >= 4);
     for (n, case) in cases.iter().enumerate() {
-        let sam2 = build(&dir, "encoder.onnx", case["decoder"].as_str().unwrap()).unwrap();
+        // Thread spinning on and off in turn: the same masks either way.
+        let sam2 = Sam2Builder::new(
+            dir.join("encoder.onnx"),
+            dir.join(case["decoder"].as_str().unwrap()),
+        )
+        .with_settings(settings().with_spinning(n % 2 == 1))
+        .build()
+        .unwrap();
         let obs = observation(&dir, case);
         let masks = sam2.segment_blocking(&obs, &prompt(case)).unwrap();
         let want_scores: Vec<f32> = case["scores"]
