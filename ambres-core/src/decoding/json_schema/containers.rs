@@ -10,6 +10,9 @@ use super::strings;
 /// Most distinct elements a `uniqueItems` array may draw from (its regex lists every sequence of distinct
 /// elements: 326 for 5).
 const MAX_UNIQUE_DOMAIN: usize = 5;
+
+/// The largest `minContains` compiled (its regex holds that many copies of the element).
+const MAX_MIN_CONTAINS: u64 = 8;
 use crate::Result;
 
 impl<'a> Compiler<'a> {
@@ -210,6 +213,58 @@ impl<'a> Compiler<'a> {
             1 => alts.pop(),
             _ => Some(self.sized(format!("(?:{})", alts.join("|")))?),
         })
+    }
+
+    /// Arrays whose elements satisfy `items` with at least `minContains` of them also satisfying
+    /// `contains`: `[(I,)* C (,(I,)* C){k-1} (,I)*]` for items `I`, `C` = items and contains, exact.
+    /// Refused: `maxContains`, `minContains` over [`MAX_MIN_CONTAINS`], two `contains` merged, and
+    /// `contains` beside `prefixItems`, `uniqueItems`, `maxItems` or a `minItems` above `minContains`
+    /// (counting both at once is not done). Out of line: see [`Compiler::object_members`].
+    #[inline(never)]
+    fn compile_contains(
+        &mut self,
+        norm: &Norm<'a>,
+        contains: &super::normalize::Contains<'a>,
+    ) -> Result<Option<String>> {
+        if contains.min == 0 && contains.max.is_none() {
+            // `contains` with `minContains: 0` holds for every array.
+            let mut rest = norm.clone();
+            rest.contains = None;
+            return self.compile_array(&rest);
+        }
+        let at = &contains.at;
+        if contains.max.is_some() {
+            return Err(unsupported("maxContains", at));
+        }
+        if contains.min > MAX_MIN_CONTAINS {
+            return Err(unsupported("minContains", at));
+        }
+        if contains.conflict
+            || !norm.prefix.is_empty()
+            || norm.unique_items.is_some()
+            || norm.max_items.is_some()
+            || norm.min_items > contains.min
+        {
+            return Err(unsupported("contains", at));
+        }
+        let items = norm.items.clone().unwrap_or_default();
+        let mut both = items.clone();
+        both.push(contains.schema.clone());
+        let (Some(item), Some(hit)) = (self.compile_conj(&items)?, self.compile_conj(&both)?)
+        else {
+            // No element satisfies `contains`: no array does.
+            return Ok(None);
+        };
+        let ws = self.ws.clone();
+        let sep = format!("{ws},{ws}");
+        let skip = format!("(?:{item}{sep})*");
+        let mut body = format!("{skip}{hit}");
+        for _ in 1..contains.min {
+            body.push_str(&format!("{sep}{skip}{hit}"));
+            body = self.sized(body)?;
+        }
+        self.sized(format!(r"\[{ws}{body}(?:{sep}{item})*{ws}\]"))
+            .map(Some)
     }
 
     /// The key patterns of `patternProperties`, translated.
@@ -431,6 +486,9 @@ impl<'a> Compiler<'a> {
 
     /// Arrays: `prefixItems`, then `items`, with the element count in `[minItems, maxItems]`.
     pub(super) fn compile_array(&mut self, norm: &Norm<'a>) -> Result<Option<String>> {
+        if let Some(contains) = norm.contains.as_deref() {
+            return self.compile_contains(norm, contains);
+        }
         if let Some(pointer) = &norm.unique_items
             && norm.max_items.is_none_or(|m| m > 1)
         {

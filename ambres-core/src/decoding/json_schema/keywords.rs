@@ -27,7 +27,7 @@ const ANNOTATIONS: &[&str] = &[
     "contentMediaType",
     "contentEncoding",
     "contentSchema",
-    // Act only together with `contains`, which is refused.
+    // Read with `contains` (nothing without it).
     "minContains",
     "maxContains",
 ];
@@ -39,7 +39,6 @@ const UNSUPPORTED: &[&str] = &[
     "if",
     "then",
     "else",
-    "contains",
     "propertyNames",
     "dependentRequired",
     "dependentSchemas",
@@ -85,6 +84,7 @@ pub(super) fn classify(
         | "additionalProperties"
         | "patternProperties"
         | "not"
+        | "contains"
         | "items"
         | "prefixItems"
         | "minItems"
@@ -255,7 +255,7 @@ mod tests {
         );
         assert_eq!(
             classify(&schema, "contains", &json!({})),
-            KeywordKind::Unsupported
+            KeywordKind::Supported
         );
         assert_eq!(classify(&schema, "then", &json!({})), KeywordKind::Ignored);
         assert_eq!(

@@ -15,6 +15,7 @@
 //! | `additionalProperties` | `false`: only listed keys; `true` or a schema: any number of extra keys *after* the listed ones, each a string without escapes that differs from every listed name |
 //! | `patternProperties` | a narrowing: a listed or required name that matches a key pattern must also satisfy its schema (a name that is not plain printable ASCII, where ECMA-262 and Unicode readings may differ, is taken to match every pattern); an extra key's value must satisfy every pattern's schema and `additionalProperties`, or, for a key matching a pattern that no listed name matches, every pattern's schema alone; refused when merged (`allOf`, `$ref`) with another schema's `properties` or `additionalProperties`, and for patterns `pattern` refuses |
 //! | `not` | where decidable: `true`, `false`, `{}`, `type` alone (the other types; without `integer`, numbers are left out: a narrowing), `required` of one name alone (an object without that key), `anyOf` of those (each negated); otherwise refused |
+//! | `contains`, `minContains` | exact: at least `minContains` (default 1, at most 8) elements satisfy `contains` (and `items`); `minContains: 0` is no constraint; refused with `maxContains`, two merged `contains`, or beside `prefixItems`, `uniqueItems`, `maxItems` or a `minItems` above `minContains` |
 //! | `items`, `prefixItems`, `minItems`, `maxItems` | exact element counts; draft-07's array `items` with `additionalItems` is `prefixItems` with `items` |
 //! | `enum`, `const` | the values, written compactly (integral numbers as integers); values other keywords reject are dropped |
 //! | `$ref`, `$defs`, `definitions`, `$anchor`, `$id` (draft-04 `id`) | local references (JSON pointers, anchors, embedded resources by `$id`) and documents registered with [`SchemaOptions::with_resource`]; recursion is expanded [`SchemaOptions::max_recursion_depth`] times; up to draft-07 (by `$schema`), `$ref` hides its siblings |
@@ -32,13 +33,13 @@
 //! Annotations that do not change validity are ignored: `title`, `description`, `$schema`, `$comment`,
 //! `examples`, `default`, `deprecated`, `readOnly`, `writeOnly`, `contentMediaType`, `contentEncoding`,
 //! `contentSchema`, `$vocabulary`, `$dynamicAnchor`, and the no-op forms `uniqueItems: false`,
-//! `minContains`/`maxContains` (which act only with the refused `contains`), `then`/`else`
+//! `minContains`/`maxContains` without `contains`, `then`/`else`
 //! without `if` and `if` without `then`/`else`, `additionalItems` without an array `items`, and `true`/`{}`
 //! values of `unevaluatedItems`, `unevaluatedProperties`, `propertyNames`,
 //! `dependentRequired`, `dependentSchemas`, `dependencies`. Keywords of no JSON Schema vocabulary (`x-…`,
 //! `markdownDescription`, `self`, `links`, …) are annotations too, as the specification says, unless
 //! [`SchemaOptions::strict_keywords`] asks to refuse them. The vocabulary keywords that change validity and
-//! are not compiled (`not` beyond the decidable forms above, `if`/`then`/`else`, `contains`, `propertyNames`, `dependentRequired`, `dependentSchemas`,
+//! are not compiled (`not` beyond the decidable forms above, `if`/`then`/`else`, `contains` beyond the forms above, `propertyNames`, `dependentRequired`, `dependentSchemas`,
 //! `dependencies`, `unevaluated*`, `$dynamicRef`, `$recursiveRef`, and a `$ref` to a document nobody
 //! registered) are refused with [`Error::UnsupportedSchemaKeyword`], naming the keyword and the JSON pointer
 //! of the schema object holding it.

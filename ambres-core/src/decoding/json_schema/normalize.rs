@@ -133,6 +133,20 @@ pub(super) struct Bound<'a> {
     pub pointer: String,
 }
 
+/// The `contains` of a schema with its `minContains` and `maxContains`.
+#[derive(Clone, Debug)]
+pub(super) struct Contains<'a> {
+    pub schema: SRef<'a>,
+    /// `minContains` (default 1).
+    pub min: u64,
+    /// `maxContains`.
+    pub max: Option<u64>,
+    /// The pointer of the schema object holding `contains`.
+    pub at: String,
+    /// Two `contains` met in an `allOf`/`$ref` merge: refused when compiled.
+    pub conflict: bool,
+}
+
 /// The `patternProperties` of a schema (merged ones concatenated).
 #[derive(Clone, Debug)]
 pub(super) struct PatternProps<'a> {
@@ -172,6 +186,8 @@ pub(super) struct Norm<'a> {
     pub max_items: Option<u64>,
     /// `uniqueItems: true`: the pointer of its schema.
     pub unique_items: Option<String>,
+    /// `contains` (with `minContains`/`maxContains`), when present (boxed, like `pattern_props`).
+    pub contains: Option<Box<Contains<'a>>>,
     pub props: Vec<(&'a str, Conj<'a>)>,
     pub required: Vec<&'a str>,
     /// `minProperties`, and the pointer of the schema that set it.
@@ -207,6 +223,7 @@ impl<'a> Norm<'a> {
             min_items: 0,
             max_items: None,
             unique_items: None,
+            contains: None,
             props: Vec::new(),
             required: Vec::new(),
             min_properties: 0,
@@ -264,6 +281,7 @@ impl<'a> Norm<'a> {
                 || self.min_items > 0
                 || self.max_items.is_some()
                 || self.unique_items.is_some()
+                || self.contains.is_some()
         } else if t == TypeSet::OBJECT {
             !self.props.is_empty()
                 || !self.required.is_empty()
@@ -340,6 +358,13 @@ impl<'a> Norm<'a> {
     /// Both `self` and `other` (allOf).
     pub fn merge(self, other: Norm<'a>) -> Norm<'a> {
         let pattern_props = self.merged_pattern_props(&other);
+        let contains = match (&self.contains, &other.contains) {
+            (Some(a), Some(_)) => Some(Box::new(Contains {
+                conflict: true,
+                ..Contains::clone(a)
+            })),
+            (a, b) => a.clone().or_else(|| b.clone()),
+        };
         let values = match (self.values.clone(), other.values.clone()) {
             (None, v) | (v, None) => v,
             (Some(a), Some(b)) => Some(
@@ -411,6 +436,7 @@ impl<'a> Norm<'a> {
             min_items: self.min_items.max(other.min_items),
             max_items: min_option(self.max_items, other.max_items),
             unique_items: self.unique_items.or(other.unique_items),
+            contains,
             props,
             required,
             min_properties_at: if other.min_properties > self.min_properties {
@@ -426,6 +452,29 @@ impl<'a> Norm<'a> {
             pruned: self.pruned || other.pruned,
         }
     }
+}
+
+/// The `contains` keyword `value` (at pointer `at`) of schema `s` (whose keywords are `map`), with its
+/// `minContains` and `maxContains`. Out of line: see [`Compiler::push_normalized`].
+#[inline(never)]
+fn contains_of<'a>(
+    s: &SRef<'a>,
+    map: &'a serde_json::Map<String, Value>,
+    value: &'a Value,
+    at: String,
+) -> Result<Box<Contains<'a>>> {
+    let bound = |key: &str| {
+        map.get(key)
+            .map(|v| count(v, &push_pointer(&s.pointer, key)))
+            .transpose()
+    };
+    Ok(Box::new(Contains {
+        schema: s.child(value, at),
+        min: bound("minContains")?.unwrap_or(1),
+        max: bound("maxContains")?,
+        at: s.pointer.clone(),
+        conflict: false,
+    }))
 }
 
 /// Pushes the schema that allows only `values` (`enum`, `const`). Out of line: see
@@ -763,6 +812,7 @@ impl<'a> Compiler<'a> {
                     }
                 }
                 "not" => self.push_negation(&s, value, at(key), &mut applied)?,
+                "contains" => n.contains = Some(contains_of(&s, map, value, at(key))?),
                 "anyOf" | "oneOf" => {
                     let branches: Vec<SRef<'a>> = schema_array(value, &at(key))?
                         .iter()

@@ -417,7 +417,6 @@ fn refuses_keywords_that_change_validity() {
         ("uniqueItems", json!(true)),
         ("not", json!({"minimum": 3})),
         ("multipleOf", json!(3)),
-        ("contains", json!({})),
         ("propertyNames", json!({"maxLength": 2})),
         ("dependentRequired", json!({"a": ["b"]})),
         ("dependentSchemas", json!({"a": {}})),
@@ -1134,5 +1133,61 @@ fn decidable_not_is_exact_against_the_oracle() {
         json!({"anyOf": [{"required": ["a"]}, {"minimum": 1}]}),
     ] {
         unsupported_at(json!({"not": undecidable}), "not", "");
+    }
+}
+
+#[test]
+fn contains_is_exact_against_the_oracle() {
+    let elements = ["1", "2", r#""s""#, "null"];
+    let mut texts = vec!["[]".to_string()];
+    for a in elements {
+        texts.push(format!("[{a}]"));
+        for b in elements {
+            texts.push(format!("[{a},{b}]"));
+            for c in elements {
+                texts.push(format!("[{a},{b},{c}]"));
+            }
+        }
+    }
+    for schema in [
+        json!({"type": "array", "contains": {"type": "string"}}),
+        json!({"type": "array", "items": {"type": ["integer", "string"]}, "contains": {"const": 1}}),
+        json!({"type": "array", "contains": {"type": "integer"}, "minContains": 2}),
+        json!({"type": "array", "contains": {"type": "integer"}, "minContains": 2, "minItems": 2}),
+        json!({"type": "array", "contains": {"type": "null"}, "minContains": 0}),
+        json!({"contains": {"const": 2}}),
+        json!({"type": "array", "items": {"type": "string"}, "contains": {"type": "integer"}}),
+    ] {
+        let oracle = jsonschema::validator_for(&schema).unwrap();
+        let check = match super::schema_to_regex(&schema, &SchemaOptions::default()) {
+            Ok(_) => checker(schema.clone()),
+            Err(Error::InvalidSchema { .. }) => {
+                for text in &texts {
+                    assert!(!oracle.is_valid(&serde_json::from_str(text).unwrap()));
+                }
+                continue;
+            }
+            Err(e) => panic!("{schema}: {e:?}"),
+        };
+        for text in &texts {
+            let valid = oracle.is_valid(&serde_json::from_str(text).unwrap());
+            assert_eq!(check(text), valid, "{schema} on {text}");
+        }
+    }
+    for (schema, keyword) in [
+        (json!({"contains": {}, "maxContains": 2}), "maxContains"),
+        (json!({"contains": {}, "minContains": 9}), "minContains"),
+        (json!({"contains": {}, "maxItems": 3}), "contains"),
+        (json!({"contains": {}, "prefixItems": [{}]}), "contains"),
+        (
+            json!({"allOf": [{"contains": {"const": 1}}, {"contains": {"const": 2}}]}),
+            "contains",
+        ),
+    ] {
+        let err = super::schema_to_regex(&schema, &SchemaOptions::default()).unwrap_err();
+        assert!(
+            matches!(&err, Error::UnsupportedSchemaKeyword { keyword: k, .. } if k == keyword),
+            "{schema}: {err:?}"
+        );
     }
 }
