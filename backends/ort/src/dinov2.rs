@@ -16,9 +16,10 @@
 //!    patches (kept within [`DinoSettings`]' bounds).
 //! 3. Refinement to pixel edges inside the coarse region's box grown by one patch: pixels are assigned to the
 //!    nearest of a few colour centres (k-means on the pixels next to the click for the object, on the
-//!    window's pixels outside the grown region for the background), with the similarity (upsampled
-//!    bilinearly) and the saliency as a prior; the mask is the 4-connected component of object pixels under
-//!    the click, holes filled; two rounds, the object's colours re-estimated from the first.
+//!    window's pixels outside the grown region for the background; at most 4,096 evenly spaced pixels of
+//!    each), with the similarity (upsampled bilinearly) and the saliency as a prior; the mask is the
+//!    4-connected component of object pixels under the click, holes filled; two rounds, the object's colours
+//!    re-estimated from the first.
 //!
 //! The score of the mask is the mean patch similarity inside it.
 
