@@ -66,6 +66,8 @@ impl<'a> Compiler<'a> {
                 }
                 None => return Ok(None),
             }
+        } else if members.len() >= 2 && members.len() <= self.options.any_key_order {
+            body = self.any_order(&members, extra.as_deref())?;
         } else if any_required {
             let first = members.iter().position(|(_, r)| *r).unwrap_or(0);
             for (i, (m, required)) in members.iter().enumerate() {
@@ -265,6 +267,49 @@ impl<'a> Compiler<'a> {
         }
         self.sized(format!(r"\[{ws}{body}(?:{sep}{item})*{ws}\]"))
             .map(Some)
+    }
+
+    /// The members of an object in any order (each at most once, the required ones all present), then any
+    /// number of `extra` members: one alternative per member that comes first, then recursively over the
+    /// members left (memoised per set; the text still lists every order, about `n!·n` member copies).
+    /// Out of line: see [`Compiler::object_members`].
+    #[inline(never)]
+    fn any_order(&self, members: &[(String, bool)], extra: Option<&str>) -> Result<String> {
+        let ws = &self.ws;
+        let sep = format!("{ws},{ws}");
+        let tail = extra.map_or(String::new(), |e| format!("(?:{sep}{e})*"));
+        let required = members
+            .iter()
+            .enumerate()
+            .filter(|(_, (_, r))| *r)
+            .fold(0usize, |mask, (i, _)| mask | 1 << i);
+        // `from[mask]`: one member of `mask` first, then the rest of `mask` (all of its required ones).
+        let full = (1usize << members.len()) - 1;
+        let mut from: Vec<String> = vec![String::new(); full + 1];
+        for mask in 1..=full {
+            let mut alts = Vec::new();
+            for (i, (m, _)) in members.iter().enumerate() {
+                if mask & 1 << i == 0 {
+                    continue;
+                }
+                let left = mask & !(1 << i);
+                let rest = if left == 0 {
+                    tail.clone()
+                } else if left & required != 0 {
+                    format!("{sep}{}", from[left])
+                } else {
+                    format!("(?:{sep}{}|{tail})", from[left])
+                };
+                alts.push(format!("{m}{rest}"));
+            }
+            from[mask] = self.sized(format!("(?:{})", alts.join("|")))?;
+        }
+        let all = std::mem::take(&mut from[full]);
+        Ok(match (required != 0, extra) {
+            (true, _) => all,
+            (false, Some(e)) => format!("(?:{all}|{e}{tail})?"),
+            (false, None) => format!("(?:{all})?"),
+        })
     }
 
     /// The key patterns of `patternProperties`, translated.

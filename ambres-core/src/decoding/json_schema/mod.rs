@@ -117,6 +117,8 @@ pub struct SchemaOptions {
     pub(crate) strict_keywords: bool,
     /// See [`SchemaOptions::strict_formats`].
     pub(crate) strict_formats: bool,
+    /// See [`SchemaOptions::any_key_order`].
+    pub(crate) any_key_order: usize,
     /// Schema documents `$ref`s may point at by URI, beside the root document (see
     /// [`SchemaOptions::with_resource`]).
     pub(crate) resources: Vec<(String, Arc<serde_json::Value>)>,
@@ -133,6 +135,7 @@ impl Default for SchemaOptions {
             forbid_unlisted_properties: false,
             strict_keywords: false,
             strict_formats: false,
+            any_key_order: 0,
             resources: Vec::new(),
         }
     }
@@ -173,6 +176,22 @@ impl SchemaOptions {
     /// [`Error::LimitExceeded`] `max_schema_nodes`. Default: 100 000.
     pub fn max_schema_nodes(&self) -> usize {
         self.max_schema_nodes
+    }
+
+    /// Objects with at least 2 and at most this many listed or required properties accept them in any order
+    /// (each at most once; extra keys still come after them), instead of the schema's order only. The regex
+    /// lists every order: about `n!·n` copies of the members (720 orders at 6), bounded by
+    /// `max_regex_bytes`; six string properties take 332 KB of regex instead of 3.5 KB (five: 55 KB, four:
+    /// 11 KB). A `minProperties`/`maxProperties` that binds keeps the schema's order. Default: 0
+    /// (schema order, what generation wants; accepting any order is for checking given texts).
+    pub fn any_key_order(&self) -> usize {
+        self.any_key_order
+    }
+
+    /// Sets [`SchemaOptions::any_key_order`].
+    pub fn with_any_key_order(mut self, max_properties: usize) -> Self {
+        self.any_key_order = max_properties;
+        self
     }
 
     /// Sets [`SchemaOptions::whitespace`].

@@ -1191,3 +1191,66 @@ fn contains_is_exact_against_the_oracle() {
         );
     }
 }
+
+#[test]
+fn any_key_order_accepts_every_order_and_nothing_invalid() {
+    let keys = [("a", "1"), ("b", r#""s""#), ("c", "null"), ("x", "1")];
+    let mut texts: Vec<String> = vec!["{}".into()];
+    // Every ordered selection of distinct keys.
+    fn grow(prefix: Vec<usize>, n: usize, out: &mut Vec<Vec<usize>>) {
+        for k in 0..n {
+            if !prefix.contains(&k) {
+                let mut next = prefix.clone();
+                next.push(k);
+                out.push(next.clone());
+                grow(next, n, out);
+            }
+        }
+    }
+    let mut orders = Vec::new();
+    grow(Vec::new(), keys.len(), &mut orders);
+    for order in orders {
+        let members: Vec<String> = order
+            .iter()
+            .map(|&k| format!("\"{}\":{}", keys[k].0, keys[k].1))
+            .collect();
+        texts.push(format!("{{{}}}", members.join(",")));
+    }
+    let props = json!({"a": {"type": "integer"}, "b": {"type": "string"}, "c": {"type": "null"}});
+    for (schema, extras_last) in [
+        (
+            json!({"type": "object", "properties": props, "required": ["a"], "additionalProperties": false}),
+            false,
+        ),
+        (
+            json!({"type": "object", "properties": props, "required": ["b", "c"]}),
+            true,
+        ),
+        (json!({"type": "object", "properties": props}), true),
+    ] {
+        let options = SchemaOptions::default().with_any_key_order(6);
+        let check = checker_with(schema.clone(), &options);
+        let oracle = jsonschema::validator_for(&schema).unwrap();
+        for text in &texts {
+            let valid = oracle.is_valid(&serde_json::from_str(text).unwrap());
+            let ours = check(text);
+            assert!(!ours || valid, "{schema} accepts the invalid {text}");
+            // The narrowing left: extra keys come after the listed ones.
+            let extra_inside = extras_last
+                && text.find("\"x\"").is_some_and(|at| {
+                    ["\"a\"", "\"b\"", "\"c\""]
+                        .iter()
+                        .any(|k| text[at..].contains(k))
+                });
+            if valid && !extra_inside {
+                assert!(ours, "{schema} rejects the valid {text}");
+            }
+        }
+    }
+    // Off by default: schema order only.
+    let schema = json!({"type": "object", "properties": props, "additionalProperties": false});
+    assert!(!checker(schema.clone())(r#"{"b":"s","a":1}"#));
+    let options = SchemaOptions::default().with_any_key_order(2);
+    // More members than the option allows: schema order.
+    assert!(!checker_with(schema, &options)(r#"{"b":"s","a":1}"#));
+}
