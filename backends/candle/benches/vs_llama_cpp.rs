@@ -19,7 +19,10 @@
 //!
 //! Run (SmolLM2 from scripts/fixtures.sh):
 //!   cargo bench -p ambres-candle --bench vs_llama_cpp -- [--parity | --parity-self candle|llama.cpp] [--tasks N] [--tokens N]
-//!   [--rounds R] [--model GGUF] [--tokenizer tokenizer.json]
+//!   [--rounds R] [--model GGUF] [--tokenizer tokenizer.json] [--own-template] [--llama-template NAME]
+//! Gemma 3 (its GGUF has no chat template: candle renders the one in tokenizer_config.json, llama.cpp its
+//! built-in `gemma`): `--model …/gemma-3-270m-q4_k_m.gguf --tokenizer …/tokenizers/gemma3/tokenizer.json
+//! --own-template --llama-template gemma`.
 //! The parity mode needs no release build: `cargo test -p ambres-candle --bench vs_llama_cpp -- --parity`
 //! (the test profile optimises candle; llama.cpp is always built optimised).
 
@@ -45,6 +48,7 @@ struct Args {
     model: PathBuf,
     tokenizer: Option<PathBuf>,
     chatml: bool,
+    llama_template: Option<String>,
     tasks: usize,
 }
 
@@ -62,6 +66,7 @@ fn parse_args() -> Args {
         model: fixtures.join("models/SmolLM2-135M-Instruct.Q4_1.gguf"),
         tokenizer: None,
         chatml: true,
+        llama_template: None,
         tasks: 50,
     };
     let mut it = std::env::args().skip(1);
@@ -81,6 +86,7 @@ fn parse_args() -> Args {
             "--model" => args.model = PathBuf::from(value()),
             "--tokenizer" => args.tokenizer = Some(PathBuf::from(value())),
             "--own-template" => args.chatml = false,
+            "--llama-template" => args.llama_template = Some(value()),
             "--tasks" => args.tasks = value().parse().expect("--tasks N"),
             "--bench" => {}
             other => panic!("unknown argument {other}"),
@@ -136,7 +142,13 @@ fn main() {
         }
         builder
     };
-    let llama_builder = || LlamaCppBuilder::new(&args.model).with_context_size(2048);
+    let llama_builder = || {
+        let builder = LlamaCppBuilder::new(&args.model).with_context_size(2048);
+        match &args.llama_template {
+            Some(t) => builder.with_chat_template(t),
+            None => builder,
+        }
+    };
     let candle = candle_builder()
         .build()
         .expect("the model loads with candle");

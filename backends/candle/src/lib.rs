@@ -5,9 +5,12 @@
 //!
 //! [`CandleModel`] implements `ambres_core::model::TokenModel`: it renders AmbRes conversations with the
 //! model's Jinja chat template (`minijinja`, as Hugging Face does), tokenizes them with the `tokenizers`
-//! crate, evaluates them with candle-transformers' quantized modules, and hands logits to core's one
-//! guided-decoding loop (`LocalVlm`). The module is chosen from the GGUF's `general.architecture`:
-//! [`SUPPORTED_ARCHITECTURES`] (the llama family, e.g. SmolLM2; Qwen3; Gemma 3). A loaded model is shared;
+//! crate, evaluates them with candle's quantized operations, and hands logits to core's one guided-decoding
+//! loop (`LocalVlm`). The module is chosen from the GGUF's `general.architecture`:
+//! [`SUPPORTED_ARCHITECTURES`] (the llama family, e.g. SmolLM2, and Qwen3 through candle-transformers'
+//! quantized modules; Gemma 3 through this crate's own, because candle-transformers 0.11.1's gates the
+//! feed-forward with SiLU instead of GELU and cannot continue a cache with a batch). The model's tokenizer
+//! is its `encode` and a batch is one forward pass, so core fast-forwards forced text. A loaded model is shared;
 //! each request is a session, and a session continues from an earlier one's evaluated sequence when that is
 //! a prefix of its prompt (the turns of one dialogue).
 //!
@@ -49,6 +52,7 @@
 //! and `metal` and [`CandleBuilder::with_device`].
 #![deny(missing_docs)]
 
+mod gemma3;
 mod gguf;
 mod imageops;
 mod llava;

@@ -87,7 +87,7 @@ impl CandleBuilder {
     }
 
     /// Context size in tokens. Default [`DEFAULT_CONTEXT_SIZE`]; capped by what the architecture's module
-    /// can position (4,096 for the llama family, the sliding window for Gemma 3).
+    /// can position (4,096 for the llama family, the GGUF's `context_length` for the others).
     pub fn with_context_size(mut self, tokens: usize) -> Self {
         self.context_size = tokens;
         self
@@ -164,11 +164,6 @@ impl CandleBuilder {
         let template = ChatTemplate::new(&source, &bos_text, &eos_text, origin)?;
         let context_size = self.context_size.min(match arch.as_str() {
             "llama" => LLAMA_MAX_POSITIONS,
-            // Single-token steps of candle's Gemma 3 attend to the whole cache: keep sequences inside the
-            // sliding window so local layers see what they would with the window applied.
-            "gemma3" => file
-                .u32("gemma3.attention.sliding_window")
-                .map_or(usize::MAX, |w| w as usize),
             _ => file
                 .u32(&format!("{arch}.context_length"))
                 .map_or(usize::MAX, |n| n as usize),
@@ -184,13 +179,22 @@ impl CandleBuilder {
             })
             .unwrap_or_else(|| arch.clone());
         let weights = match &self.lora {
-            Some(dir) => TextWeights::load(LoraAdapter::open(dir)?.merge(file)?, &self.device)?,
-            None => TextWeights::load(file, &self.device)?,
+            Some(dir) => TextWeights::load(
+                LoraAdapter::open(dir)?.merge(file)?,
+                context_size,
+                &self.device,
+            )?,
+            None => TextWeights::load(file, context_size, &self.device)?,
         };
         Ok(CandleModel {
             inner: Arc::new(Shared {
                 snapshots: Mutex::new(Vec::new()),
                 pristine: weights,
+                plain_tokenizer: {
+                    let mut plain = tokenizer.clone();
+                    plain.set_encode_special_tokens(true);
+                    plain
+                },
                 tokenizer,
                 vocabulary: Arc::new(vocabulary),
                 template,
@@ -198,7 +202,6 @@ impl CandleBuilder {
                 context_size,
                 batch_size: self.batch_size,
                 reuse_kv_cache: self.reuse_kv_cache,
-                one_token_steps: arch == "gemma3",
                 device: self.device,
                 name: format!("candle:{name}"),
                 model_path: self.model,
@@ -243,6 +246,8 @@ pub(crate) struct Shared {
     /// The weights with an empty KV cache.
     pub(crate) pristine: TextWeights,
     pub(crate) tokenizer: Tokenizer,
+    /// The same tokenizer reading special-token texts as plain text ([`TokenModel::encode`]).
+    pub(crate) plain_tokenizer: Tokenizer,
     pub(crate) vocabulary: Arc<Vocabulary>,
     pub(crate) template: ChatTemplate,
     /// The BOS id when the model wants one at the start of every prompt.
@@ -250,8 +255,6 @@ pub(crate) struct Shared {
     pub(crate) context_size: usize,
     pub(crate) batch_size: usize,
     pub(crate) reuse_kv_cache: bool,
-    /// Evaluate tokens after position 0 one at a time (candle's Gemma 3 masks only from position 0).
-    pub(crate) one_token_steps: bool,
     pub(crate) device: Device,
     pub(crate) name: String,
     pub(crate) model_path: PathBuf,
@@ -342,5 +345,16 @@ impl TokenModel for CandleModel {
 
     fn start(&self, messages: &[Message]) -> Result<CandleSession, Error> {
         CandleSession::start(Arc::clone(&self.inner), messages)
+    }
+
+    /// The model's tokenizer with special-token texts as plain text (no BOS), so `LocalVlm` fast-forwards
+    /// forced text through [`TokenSession::accept_many`](ambres_core::model::TokenSession::accept_many).
+    /// `None` when the tokenizer fails on `text`.
+    fn encode(&self, text: &str) -> Option<Vec<u32>> {
+        self.inner
+            .plain_tokenizer
+            .encode(text, false)
+            .ok()
+            .map(|e| e.get_ids().to_vec())
     }
 }

@@ -132,11 +132,7 @@ impl CandleSession {
         let weights = self.weights.as_mut().ok_or_else(state_lost)?;
         let mut rest = tokens;
         while !rest.is_empty() {
-            let step = if self.shared.one_token_steps && !self.tokens.is_empty() {
-                1
-            } else {
-                self.shared.batch_size.min(rest.len())
-            };
+            let step = self.shared.batch_size.min(rest.len());
             let (piece, tail) = rest.split_at(step);
             match weights.forward(piece, self.tokens.len(), &self.shared.device) {
                 Ok(logits) => self.logits = logits,
@@ -186,14 +182,20 @@ impl TokenSession for CandleSession {
     }
 
     fn accept(&mut self, token: u32) -> Result<(), Error> {
+        self.accept_many(&[token])
+    }
+
+    /// Evaluates all of `tokens` in one forward pass (in batches of the builder's batch size). An id
+    /// outside the vocabulary is refused before anything is evaluated.
+    fn accept_many(&mut self, tokens: &[u32]) -> Result<(), Error> {
         let n = self.shared.vocabulary.len();
-        if token as usize >= n {
+        if let Some(token) = tokens.iter().find(|&&t| t as usize >= n) {
             return Err(Error::model(
                 BACKEND,
                 format!("token id {token} is outside the vocabulary of {n}"),
             ));
         }
-        self.evaluate(&[token])
+        self.evaluate(tokens)
     }
 }
 

@@ -2,7 +2,9 @@
 
 use ambres_core::Error;
 use candle_core::{DType, Device, Tensor};
-use candle_transformers::models::{quantized_gemma3, quantized_llama, quantized_qwen3};
+use candle_transformers::models::{quantized_llama, quantized_qwen3};
+
+use crate::gemma3::Gemma3;
 
 use crate::gguf::GgufFile;
 use crate::runtime::candle_error;
@@ -18,18 +20,20 @@ pub(crate) enum TextWeights {
     Llama(quantized_llama::ModelWeights),
     /// Qwen3.
     Qwen3(quantized_qwen3::ModelWeights),
-    /// Gemma 3.
-    Gemma3(quantized_gemma3::ModelWeights),
+    /// Gemma 3 (this crate's module: candle-transformers' computes another model, see `gemma3.rs`).
+    Gemma3(Gemma3),
 }
 
 impl TextWeights {
-    /// Loads the tensors of `file` for its architecture.
+    /// Loads the tensors of `file` for its architecture; `max_positions` sizes the rotary tables where the
+    /// module takes it (Gemma 3).
     ///
     /// # Errors
     /// [`Error::Unsupported`] for an architecture outside [`SUPPORTED_ARCHITECTURES`] (the message names
     /// them); [`Error::ModelFile`] when tensors or metadata keys are missing or corrupt.
     pub(crate) fn load<R: std::io::Read + std::io::Seek>(
         file: GgufFile<R>,
+        max_positions: usize,
         device: &Device,
     ) -> Result<Self, Error> {
         let arch = file.architecture()?.to_owned();
@@ -44,8 +48,9 @@ impl TextWeights {
                 .map(TextWeights::Llama),
             "qwen3" => quantized_qwen3::ModelWeights::from_gguf(content, reader, device)
                 .map(TextWeights::Qwen3),
-            "gemma3" => quantized_gemma3::ModelWeights::from_gguf(content, reader, device)
-                .map(TextWeights::Gemma3),
+            "gemma3" => {
+                Gemma3::from_gguf(&content, reader, max_positions, device).map(TextWeights::Gemma3)
+            }
             other => {
                 return Err(Error::unsupported(format!(
                     "GGUF architecture `{other}` ({}): the candle backend loads {}",

@@ -156,9 +156,10 @@ fn greedy_ambres_turns_match_llama_cpp_on_a_subset() {
     let (Some(candle), Some(llama)) = (candle(), llama()) else {
         return;
     };
-    // Both on the token-by-token path: fast-forward (on by default) hands llama.cpp the canonical tokens of
-    // the fixed keys, which SmolLM2 spells differently in zero-shot mode, and candle has no `encode` yet;
-    // this test compares the two models, not the two loops.
+    // Both on the token-by-token path: fast-forward (on by default, on both backends) hands each the
+    // canonical tokens of the fixed keys in one batch, and candle's batched evaluation is not
+    // batch-invariant (it differs from its own one-token path by float noise, see the parity bench) while
+    // llama.cpp's is; this test compares the two models, not the two loops.
     let candle = candle.into_vlm().with_fast_forward(false);
     let llama = llama.into_vlm().with_fast_forward(false);
     let cases = [

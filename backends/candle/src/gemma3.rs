@@ -1,0 +1,357 @@
+//! Gemma 3 from GGUF, built here from candle's quantized operations instead of candle-transformers'
+//! `quantized_gemma3` module, which in 0.11.1 computes another model:
+//! - its feed-forward gate uses SiLU where Gemma uses GELU (tanh approximation), as llama.cpp and the
+//!   Hugging Face reference do (candle issue #3745): its logits on Gemma 3 270M were up to 9 off llama.cpp's
+//!   on the same file, with different top-10 tokens;
+//! - a batch after position 0 (a continued sequence, fast-forwarded tokens) fails: its mask mixes dtypes;
+//! - single-token steps ignore the sliding window of the local layers.
+//!
+//! This module follows the published architecture: embeddings scaled by √d; per layer RMS norms before and
+//! after attention and feed-forward; queries and keys RMS-normed per head, NeoX rotary positions (base
+//! `rope.freq_base` on the global layers, 10,000 on the sliding ones); every sixth layer global, the others
+//! attending to the last `attention.sliding_window` positions; grouped-query attention scaled by 1/√head;
+//! a GELU-gated feed-forward; the output layer tied to the embeddings when the GGUF has no `output.weight`.
+//! Norm weights are used as stored (GGUF conversion already adds Gemma's 1 to them).
+
+use candle_core::quantized::{QMatMul, gguf_file};
+use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
+use candle_transformers::quantized_nn::RmsNorm;
+
+/// Every `SLIDING_WINDOW_PATTERN`-th layer attends globally (Gemma 3; llama.cpp uses the same).
+const SLIDING_WINDOW_PATTERN: usize = 6;
+/// Rotary base of the sliding-window layers.
+const LOCAL_ROPE_BASE: f32 = 10_000.0;
+
+/// Sine and cosine tables of one rotary base, for positions `0..max_positions`.
+#[derive(Clone, Debug)]
+struct Rotary {
+    cos: Tensor,
+    sin: Tensor,
+}
+
+impl Rotary {
+    fn new(head_dim: usize, base: f32, max_positions: usize, device: &Device) -> Result<Self> {
+        let inverse: Vec<f32> = (0..head_dim / 2)
+            .map(|i| 1.0 / base.powf(2.0 * i as f32 / head_dim as f32))
+            .collect();
+        let inverse = Tensor::from_vec(inverse, (1, head_dim / 2), device)?;
+        let positions = Tensor::arange(0u32, max_positions as u32, device)?
+            .to_dtype(DType::F32)?
+            .reshape((max_positions, 1))?;
+        let angles = positions.matmul(&inverse)?;
+        Ok(Rotary {
+            cos: angles.cos()?,
+            sin: angles.sin()?,
+        })
+    }
+
+    /// `x` (batch, heads, length, head_dim) rotated for positions `position..position + length`.
+    fn apply(&self, x: &Tensor, position: usize) -> Result<Tensor> {
+        let length = x.dim(2)?;
+        let cos = self.cos.narrow(0, position, length)?;
+        let sin = self.sin.narrow(0, position, length)?;
+        candle_nn::rotary_emb::rope(&x.contiguous()?, &cos, &sin)
+    }
+}
+
+#[derive(Clone, Debug)]
+struct Layer {
+    q: QMatMul,
+    k: QMatMul,
+    v: QMatMul,
+    o: QMatMul,
+    q_norm: RmsNorm,
+    k_norm: RmsNorm,
+    attn_norm: RmsNorm,
+    post_attn_norm: RmsNorm,
+    ffn_norm: RmsNorm,
+    post_ffn_norm: RmsNorm,
+    gate: QMatMul,
+    up: QMatMul,
+    down: QMatMul,
+    /// `Some(window)` for a sliding-window layer: a query sees the keys less than `window` positions back.
+    window: Option<usize>,
+    rotary: Rotary,
+    /// Keys and values of the positions evaluated so far (batch, kv heads, positions, head_dim).
+    cache: Option<(Tensor, Tensor)>,
+}
+
+/// Gemma 3 weights with their KV cache. Cloning shares the weights and the cache tensors (a snapshot).
+#[derive(Clone, Debug)]
+pub(crate) struct Gemma3 {
+    embeddings: Tensor,
+    embedding_scale: f64,
+    layers: Vec<Layer>,
+    norm: RmsNorm,
+    output: QMatMul,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+    max_positions: usize,
+}
+
+impl Gemma3 {
+    /// Loads the tensors of a `gemma3` GGUF, with rotary tables for `max_positions` positions.
+    pub(crate) fn from_gguf<R: std::io::Read + std::io::Seek>(
+        content: &gguf_file::Content,
+        reader: &mut R,
+        max_positions: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        let key = |name: &str| {
+            content
+                .metadata
+                .get(&format!("gemma3.{name}"))
+                .ok_or_else(|| {
+                    candle_core::Error::Msg(format!("no `gemma3.{name}` in the metadata"))
+                })
+        };
+        let heads = key("attention.head_count")?.to_u32()? as usize;
+        let kv_heads = key("attention.head_count_kv")?.to_u32()? as usize;
+        let blocks = key("block_count")?.to_u32()? as usize;
+        let width = key("embedding_length")?.to_u32()? as usize;
+        let head_dim = key("attention.key_length")?.to_u32()? as usize;
+        let eps = f64::from(key("attention.layer_norm_rms_epsilon")?.to_f32()?);
+        let window = key("attention.sliding_window")?.to_u32()? as usize;
+        let global_base = key("rope.freq_base")
+            .and_then(|v| v.to_f32())
+            .unwrap_or(1_000_000.0);
+        if heads == 0
+            || kv_heads == 0
+            || !heads.is_multiple_of(kv_heads)
+            || !head_dim.is_multiple_of(2)
+        {
+            candle_core::bail!(
+                "unusable attention shape: {heads} heads, {kv_heads} KV heads, head size {head_dim}"
+            );
+        }
+        let tensor = |name: &str, reader: &mut R| content.tensor(reader, name, device);
+        let global = Rotary::new(head_dim, global_base, max_positions, device)?;
+        let local = Rotary::new(head_dim, LOCAL_ROPE_BASE, max_positions, device)?;
+        let embedding_q = tensor("token_embd.weight", reader)?;
+        let embeddings = embedding_q.dequantize(device)?;
+        let norm = RmsNorm::from_qtensor(tensor("output_norm.weight", reader)?, eps)?;
+        let output = match tensor("output.weight", reader) {
+            Ok(t) => QMatMul::from_qtensor(t)?,
+            Err(_) => QMatMul::from_qtensor(embedding_q)?,
+        };
+        let mut layers = Vec::with_capacity(blocks);
+        for i in 0..blocks {
+            let mut get = |name: &str| tensor(&format!("blk.{i}.{name}.weight"), reader);
+            let global_layer = (i + 1).is_multiple_of(SLIDING_WINDOW_PATTERN);
+            layers.push(Layer {
+                q: QMatMul::from_qtensor(get("attn_q")?)?,
+                k: QMatMul::from_qtensor(get("attn_k")?)?,
+                v: QMatMul::from_qtensor(get("attn_v")?)?,
+                o: QMatMul::from_qtensor(get("attn_output")?)?,
+                q_norm: RmsNorm::from_qtensor(get("attn_q_norm")?, eps)?,
+                k_norm: RmsNorm::from_qtensor(get("attn_k_norm")?, eps)?,
+                attn_norm: RmsNorm::from_qtensor(get("attn_norm")?, eps)?,
+                post_attn_norm: RmsNorm::from_qtensor(get("post_attention_norm")?, eps)?,
+                ffn_norm: RmsNorm::from_qtensor(get("ffn_norm")?, eps)?,
+                post_ffn_norm: RmsNorm::from_qtensor(get("post_ffw_norm")?, eps)?,
+                gate: QMatMul::from_qtensor(get("ffn_gate")?)?,
+                up: QMatMul::from_qtensor(get("ffn_up")?)?,
+                down: QMatMul::from_qtensor(get("ffn_down")?)?,
+                window: (!global_layer).then_some(window),
+                rotary: if global_layer {
+                    global.clone()
+                } else {
+                    local.clone()
+                },
+                cache: None,
+            });
+        }
+        Ok(Gemma3 {
+            embeddings,
+            embedding_scale: (width as f64).sqrt(),
+            layers,
+            norm,
+            output,
+            heads,
+            kv_heads,
+            head_dim,
+            max_positions,
+        })
+    }
+
+    /// Evaluates `tokens` (batch, length) at positions `position..`, after the `position` positions the
+    /// cache holds (0 starts over), and returns the logits of the last position (batch, vocabulary).
+    pub(crate) fn forward(&mut self, tokens: &Tensor, position: usize) -> Result<Tensor> {
+        let (batch, length) = tokens.dims2()?;
+        if length == 0 || position + length > self.max_positions {
+            candle_core::bail!(
+                "positions {position}..{} are outside 1..={}",
+                position + length,
+                self.max_positions
+            );
+        }
+        let cached = self.layers[0]
+            .cache
+            .as_ref()
+            .map_or(Ok(0), |(k, _)| k.dim(2))?;
+        if position != 0 && position != cached {
+            candle_core::bail!("position {position} does not follow the {cached} cached positions");
+        }
+        let device = tokens.device();
+        let embedded = self.embeddings.embedding(&tokens.flatten_all()?)?;
+        let mut x = (embedded.reshape((batch, length, ()))? * self.embedding_scale)?;
+        for layer in &mut self.layers {
+            let attended = layer.attention(
+                &layer.attn_norm.forward(&x)?,
+                position,
+                (self.heads, self.kv_heads, self.head_dim),
+                device,
+            )?;
+            x = (x + layer.post_attn_norm.forward(&attended)?)?;
+            let h = layer.ffn_norm.forward(&x)?;
+            let gated = (layer.gate.forward(&h)?.gelu()? * layer.up.forward(&h)?)?;
+            x = (x + layer.post_ffn_norm.forward(&layer.down.forward(&gated)?)?)?;
+        }
+        let last = x.i((.., length - 1, ..))?;
+        self.output.forward(&self.norm.forward(&last)?)
+    }
+}
+
+impl Layer {
+    fn attention(
+        &mut self,
+        x: &Tensor,
+        position: usize,
+        (heads, kv_heads, head_dim): (usize, usize, usize),
+        device: &Device,
+    ) -> Result<Tensor> {
+        let (batch, length, _) = x.dims3()?;
+        let split = |t: Tensor, n: usize| -> Result<Tensor> {
+            t.reshape((batch, length, n, head_dim))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let q = self.rotary.apply(
+            &self.q_norm.forward(&split(self.q.forward(x)?, heads)?)?,
+            position,
+        )?;
+        let k = self.rotary.apply(
+            &self.k_norm.forward(&split(self.k.forward(x)?, kv_heads)?)?,
+            position,
+        )?;
+        let v = split(self.v.forward(x)?, kv_heads)?;
+        let (k, v) = match (&self.cache, position) {
+            (Some((ck, cv)), p) if p > 0 => {
+                (Tensor::cat(&[ck, &k], 2)?, Tensor::cat(&[cv, &v], 2)?)
+            }
+            _ => (k, v),
+        };
+        self.cache = Some((k.clone(), v.clone()));
+        let keys = position + length;
+        let repeat = heads / kv_heads;
+        let k = candle_transformers::utils::repeat_kv(k, repeat)?.contiguous()?;
+        let v = candle_transformers::utils::repeat_kv(v, repeat)?.contiguous()?;
+        let scores = (q.matmul(&k.t()?)? / (head_dim as f64).sqrt())?;
+        let windowed = self.window.is_some_and(|w| keys > w);
+        let scores = if length > 1 || windowed {
+            scores.broadcast_add(&self.mask(length, position, device)?)?
+        } else {
+            scores
+        };
+        let weights = candle_nn::ops::softmax_last_dim(&scores)?;
+        let out =
+            weights
+                .matmul(&v)?
+                .transpose(1, 2)?
+                .reshape((batch, length, heads * head_dim))?;
+        self.o.forward(&out)
+    }
+
+    /// The additive mask (length, position + length): query `i` (at `position + i`) sees key `j` when
+    /// `j <= position + i` and, on a sliding layer, `position + i - j < window`.
+    fn mask(&self, length: usize, position: usize, device: &Device) -> Result<Tensor> {
+        let keys = position + length;
+        let values: Vec<f32> = (0..length)
+            .flat_map(|i| {
+                let at = position + i;
+                (0..keys).map(move |j| {
+                    let visible = j <= at && self.window.is_none_or(|w| at - j < w);
+                    if visible { 0.0 } else { f32::NEG_INFINITY }
+                })
+            })
+            .collect();
+        Tensor::from_vec(values, (length, keys), device)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn layer_window(window: Option<usize>) -> Layer {
+        // Only `window` matters for the mask.
+        let q = || QMatMul::Tensor(Tensor::zeros((2, 2), DType::F32, &Device::Cpu).unwrap());
+        let norm = || {
+            let w = candle_core::quantized::QTensor::quantize(
+                &Tensor::ones(2, DType::F32, &Device::Cpu).unwrap(),
+                candle_core::quantized::GgmlDType::F32,
+            )
+            .unwrap();
+            RmsNorm::from_qtensor(w, 1e-6).unwrap()
+        };
+        Layer {
+            q: q(),
+            k: q(),
+            v: q(),
+            o: q(),
+            q_norm: norm(),
+            k_norm: norm(),
+            attn_norm: norm(),
+            post_attn_norm: norm(),
+            ffn_norm: norm(),
+            post_ffn_norm: norm(),
+            gate: q(),
+            up: q(),
+            down: q(),
+            window,
+            rotary: Rotary::new(2, 10_000.0, 8, &Device::Cpu).unwrap(),
+            cache: None,
+        }
+    }
+
+    fn visible(layer: &Layer, length: usize, position: usize) -> Vec<Vec<u8>> {
+        let mask = layer.mask(length, position, &Device::Cpu).unwrap();
+        mask.to_vec2::<f32>()
+            .unwrap()
+            .into_iter()
+            .map(|r| r.into_iter().map(|v| u8::from(v == 0.0)).collect())
+            .collect()
+    }
+
+    #[test]
+    fn the_mask_is_causal_and_continues_a_cache() {
+        let global = layer_window(None);
+        assert_eq!(visible(&global, 2, 0), [vec![1, 0], vec![1, 1]]);
+        assert_eq!(
+            visible(&global, 2, 3),
+            [vec![1, 1, 1, 1, 0], vec![1, 1, 1, 1, 1]],
+            "a batch after position 0 sees the whole cache and itself causally"
+        );
+    }
+
+    #[test]
+    fn sliding_layers_see_the_last_window_positions() {
+        let local = layer_window(Some(2));
+        assert_eq!(
+            visible(&local, 3, 0),
+            [vec![1, 0, 0], vec![1, 1, 0], vec![0, 1, 1]]
+        );
+        assert_eq!(visible(&local, 1, 4), [vec![0, 0, 0, 1, 1]]);
+    }
+
+    #[test]
+    fn rotary_tables_are_cos_and_sin_of_position_times_frequency() {
+        let r = Rotary::new(4, 100.0, 3, &Device::Cpu).unwrap();
+        let cos = r.cos.to_vec2::<f32>().unwrap();
+        let sin = r.sin.to_vec2::<f32>().unwrap();
+        // Frequencies 1 and 1/10 for head size 4, base 100.
+        assert!((cos[2][0] - 2f32.cos()).abs() < 1e-6);
+        assert!((sin[2][1] - 0.2f32.sin()).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,286 @@
+//! The candle backend on a second real model: Gemma 3 270M (base; Q4_K_M GGUF from PyPI, SentencePiece
+//! `tokenizer.json` and the Gemma 3 chat template from its `tokenizer_config.json`, both from npm), the AmbRes
+//! dialogue on it in both backends, and its parity with the llama.cpp backend on the same file.
+
+use std::sync::OnceLock;
+
+use ambres_candle::{CandleBuilder, CandleModel};
+use ambres_core::Error;
+use ambres_core::model::{ChatRequest, LocalVlm, Message, TokenModel, TokenSession};
+use ambres_core::outputs::{
+    AMBIGUITY_SCHEMA, AmbiguityVerdict, SchemaOutput, TASK_OBJECTS_SCHEMA, TaskObjects,
+};
+use ambres_core::prompts;
+use ambres_llama_cpp::{LlamaCppBuilder, LlamaCppModel};
+use ambres_test_support::require_fixture;
+use ambres_test_support::tabletop;
+
+const GEMMA3: &str = "models/gemma-3-270m-q4_k_m.gguf";
+const TOKENIZER: &str = "tokenizers/gemma3/tokenizer.json";
+
+/// One candle model per test process (loading is the slow part).
+fn candle() -> Option<CandleModel> {
+    static MODEL: OnceLock<CandleModel> = OnceLock::new();
+    let (model, tokenizer) = (
+        ambres_test_support::fixture(GEMMA3)?,
+        ambres_test_support::fixture(TOKENIZER)?,
+    );
+    Some(
+        MODEL
+            .get_or_init(|| {
+                CandleBuilder::new(model)
+                    .with_tokenizer(tokenizer)
+                    .build()
+                    .expect("Gemma 3 loads with candle")
+            })
+            .clone(),
+    )
+}
+
+/// The same file through llama.cpp, with its built-in `gemma` template (the GGUF has none), which renders
+/// what the Hugging Face template renders for these conversations.
+fn llama() -> Option<LlamaCppModel> {
+    static MODEL: OnceLock<LlamaCppModel> = OnceLock::new();
+    let model = ambres_test_support::fixture(GEMMA3)?;
+    Some(
+        MODEL
+            .get_or_init(|| {
+                LlamaCppBuilder::new(model)
+                    .with_chat_template("gemma")
+                    .with_threads(1)
+                    .with_context_size(1024)
+                    .build()
+                    .expect("Gemma 3 loads with llama.cpp")
+            })
+            .clone(),
+    )
+}
+
+fn both() -> Option<(CandleModel, LlamaCppModel)> {
+    Some((candle()?, llama()?))
+}
+
+fn assert_schema_valid(schema: &str, text: &str) {
+    let schema: serde_json::Value = serde_json::from_str(schema).unwrap();
+    let instance: serde_json::Value =
+        serde_json::from_str(text).unwrap_or_else(|e| panic!("reply is not JSON ({e}): {text:?}"));
+    assert!(
+        jsonschema::is_valid(&schema, &instance),
+        "{text:?} violates its schema"
+    );
+}
+
+fn top_k(values: &[f32], k: usize) -> Vec<usize> {
+    let mut ids: Vec<usize> = (0..values.len()).collect();
+    ids.sort_by(|&a, &b| values[b].total_cmp(&values[a]).then(a.cmp(&b)));
+    ids.truncate(k);
+    ids
+}
+
+fn turn1(scene: &str, task: &str) -> Vec<Message> {
+    vec![tabletop::first_message(scene, task)]
+}
+
+#[test]
+fn loads_with_the_tokenizer_json_and_its_chat_template() {
+    let Some(model) = candle() else { return };
+    assert_eq!(model.name(), "candle:Gemma 3 270m");
+    assert_eq!(
+        model.context_size(),
+        4096,
+        "the default, inside the GGUF's 32,768"
+    );
+    assert_eq!(
+        model
+            .render_prompt(&[
+                Message::user("  Hi  "),
+                Message::assistant("Hello."),
+                Message::user("Bye")
+            ])
+            .unwrap(),
+        "<bos><start_of_turn>user\nHi<end_of_turn>\n<start_of_turn>model\nHello.<end_of_turn>\n\
+         <start_of_turn>user\nBye<end_of_turn>\n<start_of_turn>model\n",
+        "the Gemma 3 template from tokenizer_config.json: `model` for the assistant, trimmed contents"
+    );
+    let vocab = model.vocabulary();
+    assert_eq!(
+        vocab.len(),
+        262_145,
+        "tokenizer.json lists one id more than the GGUF"
+    );
+    assert!(vocab.is_eos(106), "<end_of_turn> ends replies");
+    assert!(vocab.is_eos(1), "<eos> ends replies");
+    assert_eq!(vocab.token_bytes(105), None, "<start_of_turn> is special");
+    let prompt = model.tokenize("<bos><start_of_turn>user\n").unwrap();
+    assert_eq!(prompt[..2], [2, 105], "special texts become their ids");
+    let plain = model.encode("<start_of_turn>").unwrap();
+    assert!(
+        !plain.contains(&105) && vocab.decode(&plain) == b"<start_of_turn>",
+        "encode reads special texts as plain text: {plain:?}"
+    );
+}
+
+#[test]
+fn without_a_tokenizer_json_the_sentencepiece_gguf_is_unsupported() {
+    let path = require_fixture!(GEMMA3);
+    let error = CandleBuilder::new(path).build().unwrap_err();
+    assert!(matches!(error, Error::Unsupported { .. }), "{error:?}");
+    assert!(error.to_string().contains("tokenizer.json"), "{error}");
+}
+
+#[test]
+fn tokenizer_and_vocabulary_agree_with_llama_cpp() {
+    let Some((candle, llama)) = both() else {
+        return;
+    };
+    let (cv, lv) = (candle.vocabulary(), llama.vocabulary());
+    assert_eq!(lv.len(), 262_144);
+    // Where both give a token text it is the same; llama.cpp gives none for the 6,244 `<unusedN>` and
+    // other reserved pieces that tokenizer.json lists as ordinary added tokens (candle's guide may spell
+    // such a text, which tokenizes back to the same id).
+    let (mut only_candle, mut only_llama, mut differ) = (0, 0, Vec::new());
+    for id in 0..lv.len() as u32 {
+        match (cv.token_bytes(id), lv.token_bytes(id)) {
+            (Some(a), Some(b)) if a != b => differ.push(id),
+            (Some(_), None) => only_candle += 1,
+            (None, Some(_)) => only_llama += 1,
+            _ => {}
+        }
+    }
+    eprintln!(
+        "token texts only in candle's vocabulary: {only_candle}, only in llama.cpp's: {only_llama}"
+    );
+    assert!(differ.is_empty(), "ids whose texts differ: {differ:?}");
+    assert!(
+        only_candle <= 6_300 && only_llama <= 2,
+        "{only_candle} / {only_llama}"
+    );
+    assert_eq!(cv.eos_ids(), [1, 106]);
+    assert!(cv.eos_ids().iter().all(|&id| lv.is_eos(id)));
+    let texts = [
+        "Put the red block in the blue bowl.",
+        "  leading spaces, trailing spaces  ",
+        "naïve café — “quotes” and emoji 🤖🧱",
+        "{\"task_objects\": [\"red block\", \"blue bowl\"]}",
+        "\", \"explanation\": \"",
+        "<point x=\"61.5\" y=\"40.6\" alt=\"cup\">cup</point>",
+        "tabs\tand\nnewlines\r\n\n  indented",
+        "数字 12345 と日本語 1000000",
+        "I'm sure you'll DON'T   it's",
+        "<end_of_turn> as text",
+    ];
+    for text in texts {
+        let ours = candle.encode(text).unwrap();
+        assert_eq!(ours, llama.tokenize(text), "{text:?}");
+        assert_eq!(cv.decode(&ours), text.as_bytes(), "{text:?}");
+    }
+}
+
+/// Turns 1–3 of the AmbRes dialogue (ground, classify, and when ambiguous the answer and the resolution),
+/// greedy, on one backend: every reply valid for its schema.
+fn dialogue<M: TokenModel>(
+    vlm: &LocalVlm<M>,
+    scene: &str,
+    task: &str,
+    answer: &str,
+) -> Vec<String> {
+    let mut messages = turn1(scene, task);
+    let ground = ChatRequest::new(messages.clone())
+        .with_constraint(TaskObjects::constraint())
+        .with_max_tokens(32);
+    let objects = vlm.generate(&ground).unwrap().into_text();
+    assert_schema_valid(TASK_OBJECTS_SCHEMA, &objects);
+    messages.push(Message::assistant(objects.clone()));
+    messages.push(prompts::ambiguity_turn());
+    let classify = ChatRequest::new(messages.clone())
+        .with_constraint(AmbiguityVerdict::constraint())
+        .with_max_tokens(48);
+    let verdict = vlm.generate(&classify).unwrap().into_text();
+    assert_schema_valid(AMBIGUITY_SCHEMA, &verdict);
+    let mut replies = vec![objects, verdict.clone()];
+    let value: serde_json::Value = serde_json::from_str(&verdict).unwrap();
+    if value["task_ambiguous"] == serde_json::Value::Bool(true) {
+        messages.push(Message::assistant(verdict));
+        messages.push(prompts::answer_turn(answer));
+        let resolve = ChatRequest::new(messages)
+            .with_constraint(TaskObjects::constraint())
+            .with_max_tokens(32);
+        let resolved = vlm.generate(&resolve).unwrap().into_text();
+        assert_schema_valid(TASK_OBJECTS_SCHEMA, &resolved);
+        replies.push(resolved);
+    }
+    replies
+}
+
+#[test]
+fn the_ambres_dialogue_runs_on_both_backends() {
+    let Some((candle, llama)) = both() else {
+        return;
+    };
+    let (cv, lv) = (candle.into_vlm(), llama.into_vlm());
+    let (scene, task, answer) = (
+        "red block, blue block, green bowl",
+        "Put the block in the green bowl.",
+        &prompts::answer_text("red block"),
+    );
+    let a = dialogue(&cv, scene, task, answer);
+    let b = dialogue(&lv, scene, task, answer);
+    eprintln!("candle:    {a:?}\nllama.cpp: {b:?}");
+    assert_eq!(a[0], b[0], "turn 1 agrees");
+}
+
+/// Parity with llama.cpp on the same file over three of the 50 tasks (three scenes and templates):
+/// greedy turns 1 and 2 (turn 2 on candle's turn-1 reply, so both see one prompt), and the first-step
+/// logits' top-1, top-10 sets and largest difference. Prints the figures.
+#[test]
+fn greedy_turns_and_first_step_logits_against_llama_cpp() {
+    let Some((candle, llama)) = both() else {
+        return;
+    };
+    let tasks: Vec<(String, String)> = tabletop::tasks().into_iter().step_by(22).collect();
+    assert_eq!(tasks.len(), 3);
+    let (cv, lv) = (candle.clone().into_vlm(), llama.clone().into_vlm());
+    let (mut same, mut same1, mut top1, mut top10, mut worst) = (0, 0, 0, 0, 0.0f32);
+    for (scene, task) in &tasks {
+        let mut messages = turn1(scene, task);
+        {
+            let mut a = candle.start(&messages).unwrap();
+            let mut b = llama.start(&messages).unwrap();
+            let n = llama.vocabulary().len();
+            let (x, y) = (&a.logits().unwrap()[..n], &b.logits().unwrap()[..n]);
+            let (mut tx, mut ty) = (top_k(x, 10), top_k(y, 10));
+            top1 += usize::from(tx[0] == ty[0]);
+            tx.sort_unstable();
+            ty.sort_unstable();
+            top10 += usize::from(tx == ty);
+            let diff = x
+                .iter()
+                .zip(y)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0f32, f32::max);
+            worst = worst.max(diff);
+        }
+        let ground = ChatRequest::new(messages.clone())
+            .with_constraint(TaskObjects::constraint())
+            .with_max_tokens(32);
+        let a1 = cv.generate(&ground).unwrap().into_text();
+        let b1 = lv.generate(&ground).unwrap().into_text();
+        messages.push(Message::assistant(a1.clone()));
+        messages.push(prompts::ambiguity_turn());
+        let verdict = ChatRequest::new(messages)
+            .with_constraint(AmbiguityVerdict::constraint())
+            .with_max_tokens(48);
+        let a2 = cv.generate(&verdict).unwrap().into_text();
+        let b2 = lv.generate(&verdict).unwrap().into_text();
+        same1 += usize::from(a1 == b1);
+        same += usize::from(a1 == b1 && a2 == b2);
+        if a1 != b1 || a2 != b2 {
+            eprintln!("{task:?} differs:\n  candle    {a1} | {a2}\n  llama.cpp {b1} | {b2}");
+        }
+    }
+    eprintln!(
+        "Gemma 3 parity candle vs llama.cpp: {same}/3 tasks with identical greedy turns 1 and 2 (turn 1 \
+         alone {same1}/3); first-step top-1 equal {top1}/3, top-10 sets equal {top10}/3; largest first-step \
+         logit difference {worst:.4}"
+    );
+}
