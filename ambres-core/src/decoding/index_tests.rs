@@ -815,3 +815,51 @@ fn a_lazy_dfa_builds_only_what_is_visited_and_reports_its_limit() {
     assert!(step > 2 && guide.allows(u32::from(b'q')), "step {step}");
     assert!(idx.complete().is_err());
 }
+
+#[test]
+fn concurrent_guides_on_one_lazy_index_see_the_complete_dfa_masks() {
+    // Four threads walk seeded random paths over one lazy index while a fifth completes it; every mask
+    // and accepting flag must equal the complete minimal DFA's at the same text.
+    use rand::{Rng, SeedableRng};
+    let v = byte_complete(vec![b"ab".to_vec(), b"\"a".to_vec(), b"12".to_vec()]);
+    let constraint = Constraint::JsonSchema(serde_json::json!({
+        "type": "object",
+        "properties": {
+            "k": {"type": "string", "maxLength": 5},
+            "n": {"type": "integer", "minimum": -50, "maximum": 5000},
+            "e": {"enum": ["alpha", "beta", 3]}
+        },
+        "required": ["k", "n"],
+        "additionalProperties": false
+    }));
+    let (lazy, complete) = lazy_and_complete(&constraint, &v).unwrap();
+    std::thread::scope(|scope| {
+        scope.spawn(|| lazy.complete().unwrap());
+        for seed in 0..4u64 {
+            let (lazy, complete, v) = (Arc::clone(&lazy), Arc::clone(&complete), Arc::clone(&v));
+            scope.spawn(move || {
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+                for _ in 0..30 {
+                    let (mut a, mut b) = (
+                        Guide::new(Arc::clone(&lazy)),
+                        Guide::new(Arc::clone(&complete)),
+                    );
+                    for _ in 0..60 {
+                        let mask = allowed(&a);
+                        assert_eq!(mask, allowed(&b));
+                        assert_eq!(a.is_accepting(), b.is_accepting());
+                        let text: Vec<u32> = mask.into_iter().filter(|&t| !v.is_eos(t)).collect();
+                        if text.is_empty() {
+                            break;
+                        }
+                        let token = text[rng.random_range(0..text.len())];
+                        a.advance(token).unwrap();
+                        b.advance(token).unwrap();
+                    }
+                }
+            });
+        }
+    });
+    let stats = lazy.stats();
+    assert_eq!(stats.index_states, stats.dfa_states, "{stats:?}");
+}
