@@ -16,8 +16,8 @@
 //!    patches (kept within [`DinoSettings`]' bounds).
 //! 3. Refinement to pixel edges inside the coarse region's box grown by one patch: pixels are assigned to the
 //!    nearest of a few colour centres (k-means on the pixels next to the click for the object, on the
-//!    window's pixels outside the grown region for the background; at most 4,096 evenly spaced pixels of
-//!    each), with the similarity (upsampled bilinearly) and the saliency as a prior; the mask is the
+//!    window's pixels outside the grown region for the background; at most 4,096 pixels of each, spread
+//!    evenly), with the similarity (upsampled bilinearly) and the saliency as a prior; the mask is the
 //!    4-connected component of object pixels under the click, holes filled; two rounds, the object's colours
 //!    re-estimated from the first.
 //!
@@ -599,17 +599,25 @@ fn fill_holes(mask: &mut [bool], w: usize, h: usize) {
     }
 }
 
-/// At most this many samples go into [`kmeans`]: evenly spaced ones stand for a larger set.
+/// At most this many samples go into [`kmeans`]: one from each equal stretch of a larger set stands for it.
 const KMEANS_SAMPLES: usize = 4096;
 
-/// `k` colour centres of `samples` (deterministic: at most [`KMEANS_SAMPLES`] evenly spaced samples, seeded
-/// from evenly spaced ones; 8 Lloyd rounds, nearest by squared distance).
+/// `k` colour centres of `samples` (deterministic: at most [`KMEANS_SAMPLES`] samples, one from each equal
+/// stretch, seeded from evenly spaced ones; 8 Lloyd rounds, nearest by squared distance).
 fn kmeans(samples: &[[f32; 3]], k: usize) -> Vec<[f32; 3]> {
     if samples.is_empty() {
         return Vec::new();
     }
-    let stride = samples.len().div_ceil(KMEANS_SAMPLES);
-    let samples: Vec<[f32; 3]> = samples.iter().step_by(stride).copied().collect();
+    // One sample from each of `n` equal stretches, at a golden-ratio offset within it (a fixed stride would
+    // alias with a pattern of the same period).
+    let n = samples.len().min(KMEANS_SAMPLES);
+    let stretch = samples.len() as f64 / n as f64;
+    let samples: Vec<[f32; 3]> = (0..n)
+        .map(|j| {
+            let offset = (j as f64 * 0.618_033_988_75).fract();
+            samples[(((j as f64 + offset) * stretch) as usize).min(samples.len() - 1)]
+        })
+        .collect();
     let k = k.min(samples.len());
     let mut centres: Vec<[f32; 3]> = (0..k).map(|i| samples[i * samples.len() / k]).collect();
     let dist2 = |a: &[f32; 3], b: &[f32; 3]| {
@@ -674,5 +682,17 @@ mod tests {
         let mut c = kmeans(&s, 2);
         c.sort_by(|a, b| a[0].total_cmp(&b[0]));
         assert_eq!(c, vec![[10.0, 10.0, 10.0], [200.0, 10.0, 10.0]]);
+        // More samples than are used, in a pattern whose period is the stretch: both colours are still found.
+        let mut many = Vec::new();
+        for i in 0..3 * KMEANS_SAMPLES {
+            many.push(if i % 3 == 0 {
+                [250.0, 0.0, 0.0]
+            } else {
+                [0.0, 0.0, 250.0]
+            });
+        }
+        let mut c = kmeans(&many, 2);
+        c.sort_by(|a, b| a[0].total_cmp(&b[0]));
+        assert_eq!(c, vec![[0.0, 0.0, 250.0], [250.0, 0.0, 0.0]]);
     }
 }
