@@ -139,6 +139,16 @@ impl BackendArgs {
     /// own scene, `eval` reads the dataset's annotations).
     pub fn check_options_used(&self, reads_annotation: bool) -> Result<(), CliError> {
         // Each option given, and the backends that read it.
+        #[cfg_attr(
+            not(any(
+                feature = "mock",
+                feature = "llama-cpp",
+                feature = "candle",
+                feature = "ort",
+                feature = "http"
+            )),
+            allow(unused_mut)
+        )]
         let mut given: Vec<(&str, &[&str])> = Vec::new();
         #[cfg(feature = "mock")]
         if self.annotation.is_some() {
