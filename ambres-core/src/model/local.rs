@@ -426,7 +426,6 @@ impl<'a> Generation<'a> {
             if self.vocabulary.is_eos(token) {
                 break FinishReason::Stop;
             }
-            session.accept(token)?;
             if let Some((top, log_z)) = step {
                 // The chosen token is allowed, so the mask left its raw logit in place.
                 let chosen = self.token_logprob(token, self.logits[token as usize] - log_z);
@@ -436,6 +435,12 @@ impl<'a> Generation<'a> {
             }
             if self.push_token(token) {
                 break FinishReason::StopString;
+            }
+            // The model evaluates a token only where another step follows: not the one that completes the
+            // constraint, nor the one that reaches the limit (on llama.cpp each is a whole decode).
+            let complete = self.guide.as_ref().is_some_and(Guide::is_finished);
+            if !complete && self.generated < self.request.max_tokens {
+                session.accept(token)?;
             }
             look_for_forced = self.encode.is_some();
         };
@@ -618,6 +623,8 @@ mod tests {
         /// Model steps (`logits` calls) and `accept_many` calls so far, over all sessions.
         steps: Arc<std::sync::atomic::AtomicUsize>,
         batches: Arc<std::sync::atomic::AtomicUsize>,
+        /// Tokens accepted (evaluated) so far, one by one or in batches.
+        accepted: Arc<std::sync::atomic::AtomicUsize>,
         /// Whether `encode` tokenizes (one token per byte).
         encodes: bool,
     }
@@ -635,6 +642,7 @@ mod tests {
                     .with_deterministic(true),
                 steps: Arc::default(),
                 batches: Arc::default(),
+                accepted: Arc::default(),
                 encodes: true,
             }
         }
@@ -647,6 +655,7 @@ mod tests {
         logits: Vec<f32>,
         steps: Arc<std::sync::atomic::AtomicUsize>,
         batches: Arc<std::sync::atomic::AtomicUsize>,
+        accepted: Arc<std::sync::atomic::AtomicUsize>,
     }
 
     impl TokenModel for Parrot {
@@ -668,6 +677,7 @@ mod tests {
                 logits: vec![0.0; self.logits_len],
                 steps: Arc::clone(&self.steps),
                 batches: Arc::clone(&self.batches),
+                accepted: Arc::clone(&self.accepted),
             })
         }
         fn encode(&self, text: &str) -> Option<Vec<u32>> {
@@ -700,6 +710,7 @@ mod tests {
         }
         fn accept(&mut self, token: u32) -> Result<()> {
             let byte = u8::try_from(token).map_err(|_| Error::model("parrot", "EOS accepted"))?;
+            self.accepted.fetch_add(1, Ordering::Relaxed);
             self.said.push(byte);
             Ok(())
         }
@@ -752,6 +763,36 @@ mod tests {
         assert_eq!(fast_steps, slow_steps - forwarded);
         // A model that cannot tokenize takes every step.
         assert_eq!(plain_steps, slow_steps);
+    }
+
+    #[test]
+    fn the_token_that_ends_a_reply_is_not_evaluated() {
+        // (reply the parrot wants, request, tokens the model evaluates out of those generated)
+        let guided = request().with_constraint(TaskObjects::constraint());
+        let cases = [
+            // The token that completes the constraint: nothing follows it.
+            (r#"{"task_objects":["a"]}"#, guided.clone(), -1),
+            (r#"{"task_objects":["a"]}"#, guided.with_top_logprobs(2), -1),
+            // The token that reaches the limit (constrained or not).
+            ("abcdefgh", request().with_max_tokens(5), -1),
+            // Ended by end-of-sequence, which is never accepted: every text token was evaluated.
+            ("abc", request(), 0),
+        ];
+        for (reply, request, evaluated) in cases {
+            let parrot = Parrot::new(reply);
+            let accepted = Arc::clone(&parrot.accepted);
+            let out = LocalVlm::new(Arc::new(parrot))
+                .with_fast_forward(false)
+                .generate(&request)
+                .unwrap();
+            let generated = out.generated_tokens.unwrap() as isize;
+            assert_eq!(
+                accepted.load(Ordering::Relaxed) as isize,
+                generated + evaluated,
+                "{reply:?} -> {:?}",
+                out.text
+            );
+        }
     }
 
     #[test]

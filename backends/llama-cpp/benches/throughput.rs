@@ -9,7 +9,10 @@
 //!   (a) unconstrained;
 //!   (b) the ambiguity schema, fast-forward off (every forced token a step of its own);
 //!   (d) the ambiguity schema with fast-forward (forced keys such as `{"task_ambiguous":` in one batch).
-//! Prints (d)/(a) (target: (d) at least 1.15× faster, i.e. time (a)/(d) >= 1.15) and (d)/(b).
+//! Prints (d)/(a) (target: (d) at least 1.15× faster, i.e. time (a)/(d) >= 1.15) and (d)/(b), per reply
+//! and per generated token (the like-for-like figure when (a)'s replies are shorter or longer than the
+//! schema's), and, from one counted pass, where each way's work goes: tokens, model steps, forced tokens
+//! taken in fast-forward batches, and llama.cpp evaluations per reply.
 //! Each round runs (a), (b), (c) once, interleaved so machine load hits all three alike; the prompt is
 //! evaluated once per way and reused (KV cache) so the figures are decoding speed. Prints the median
 //! tokens/s of each and the ratios (targets: (b)/(a) >= 0.98, (a)/(c) >= 0.95), both as the ratio of the
@@ -32,9 +35,11 @@ use std::time::Instant;
 use ambres_core::decoding::{
     CompileOptions, Guide, Sampler, TokenIndex, TokenMask, Vocabulary, apply_mask,
 };
-use ambres_core::model::{ChatRequest, Message, Sampling, TokenModel};
-use ambres_core::outputs::{AmbiguityVerdict, SchemaOutput, TaskObjects};
+use ambres_core::model::{ChatRequest, LocalVlm, Message, Sampling, TokenModel};
+use ambres_core::outputs::{AmbiguityVerdict, SchemaOutput};
 use ambres_llama_cpp::{LlamaCppBuilder, shared_backend};
+use ambres_test_support::conformance::Counting;
+use ambres_test_support::tabletop;
 use llama_cpp_2::context::params::LlamaContextParams;
 use llama_cpp_2::llama_batch::LlamaBatch;
 use llama_cpp_2::model::LlamaModel;
@@ -263,7 +268,8 @@ const TASKS: [(&str, &str); 4] = [
     ),
 ];
 
-/// (a), (b), (d) on whole turn-2 replies: wall time per reply, medians over rounds, and the ratios; with
+/// (a), (b), (d) on whole turn-2 replies: wall time per reply from a cached prompt, medians over rounds, and
+/// the ratios; with
 /// `few_shot`, after the two example dialogues of the AmbRes-prompt mode (the model then answers in JSON
 /// even unconstrained, so (a) and (d) replies are of like length).
 fn turn_two_replies(model: &ambres_llama_cpp::LlamaCppModel, args: &Args, few_shot: bool) {
@@ -272,7 +278,7 @@ fn turn_two_replies(model: &ambres_llama_cpp::LlamaCppModel, args: &Args, few_sh
     let slow = model.clone().into_vlm().with_fast_forward(false);
     let max_tokens = args.tokens.max(96);
     // Turn 1 once per task (guided, greedy), so each turn-2 prompt is the real dialogue's.
-    let turns: Vec<Vec<Message>> = TASKS
+    let turns: Vec<ChatRequest> = TASKS
         .iter()
         .map(|(scene, task)| {
             let mut messages = if few_shot {
@@ -280,30 +286,44 @@ fn turn_two_replies(model: &ambres_llama_cpp::LlamaCppModel, args: &Args, few_sh
             } else {
                 Vec::new()
             };
-            messages.push(Message::user(format!(
-                "Objects on the table: {scene}.\n{}",
-                ambres_core::prompts::task_text(task)
-            )));
+            messages.push(tabletop::first_message(scene, task));
             let ground = fast
-                .generate(
-                    &ChatRequest::new(messages.clone())
-                        .with_constraint(TaskObjects::constraint())
-                        .with_max_tokens(48),
-                )
+                .generate(&tabletop::turn1(messages.clone()))
                 .expect("turn 1");
-            messages.push(Message::assistant(ground.text()));
-            messages.push(ambres_core::prompts::ambiguity_turn());
-            messages
+            tabletop::turn2(messages, ground.text())
         })
         .collect();
-    let free: Vec<ChatRequest> = turns
-        .iter()
-        .map(|m| ChatRequest::new(m.clone()).with_max_tokens(max_tokens))
+    let guided: Vec<ChatRequest> = turns
+        .into_iter()
+        .map(|r| r.with_max_tokens(max_tokens))
         .collect();
-    let guided: Vec<ChatRequest> = free
+    let free: Vec<ChatRequest> = guided
         .iter()
-        .map(|r| r.clone().with_constraint(AmbiguityVerdict::constraint()))
+        .map(|r| ChatRequest::new(r.messages().to_vec()).with_max_tokens(max_tokens))
         .collect();
+    // Where the model's work goes, per reply (one counted pass, not timed): tokens generated, model
+    // steps (`logits` calls: each sampled token, plus the end-of-sequence step), the forced tokens taken in
+    // fast-forward batches, and evaluations (llama.cpp decodes after the prompt: one per accepted token,
+    // one per batch).
+    let census = |requests: &[ChatRequest], fast_forward: bool, name: &str| {
+        let counting = Counting::new(model.clone());
+        let counts = counting.counts();
+        let vlm = LocalVlm::new(Arc::new(counting)).with_fast_forward(fast_forward);
+        let tokens: usize = requests.iter().map(|r| generated(vlm.generate(r)).0).sum();
+        let n = requests.len() as f64;
+        println!(
+            "turn 2 {mode} {name}: per reply {:.1} tokens, {:.1} model steps, {:.1} forced tokens in {:.1} \
+             batches, {:.1} evaluations",
+            tokens as f64 / n,
+            counts.steps() as f64 / n,
+            counts.batched() as f64 / n,
+            counts.batches() as f64 / n,
+            counts.evaluations() as f64 / n,
+        );
+    };
+    census(&free, true, "(a)");
+    census(&guided, false, "(b)");
+    census(&guided, true, "(d)");
     // Warm up, and check (b) and (d) agree.
     let (mut tokens_a, mut tokens_d) = (0, 0);
     let mut same = 0;
@@ -324,17 +344,27 @@ fn turn_two_replies(model: &ambres_llama_cpp::LlamaCppModel, args: &Args, few_sh
     );
     let (mut ta, mut tb, mut td) = (Vec::new(), Vec::new(), Vec::new());
     let (mut rda, mut rdb) = (Vec::new(), Vec::new());
+    // Milliseconds and tokens over all timed replies, per way: the like-for-like time per token.
+    let mut totals = [(0.0f64, 0usize); 3];
     for _ in 0..args.rounds {
         for (f, g) in free.iter().zip(&guided) {
-            let t = Instant::now();
-            generated(fast.generate(f));
-            let a = t.elapsed().as_secs_f64() * 1e3;
-            let t = Instant::now();
-            generated(slow.generate(g));
-            let b = t.elapsed().as_secs_f64() * 1e3;
-            let t = Instant::now();
-            generated(fast.generate(g));
-            let d = t.elapsed().as_secs_f64() * 1e3;
+            // Each timed reply starts from the same cache state: its prompt evaluated and kept (an untimed
+            // one-token request on it first). Without this, (a), which followed the previous task's reply,
+            // paid for evaluating its prompt and (b) and (d), which followed (a) on the same prompt, did not.
+            let primed = f.clone().with_max_tokens(1);
+            let timed = |vlm: &LocalVlm<ambres_llama_cpp::LlamaCppModel>, request: &ChatRequest| {
+                generated(fast.generate(&primed));
+                let t = Instant::now();
+                let (n, _) = generated(vlm.generate(request));
+                (n, t.elapsed().as_secs_f64() * 1e3)
+            };
+            let (na, a) = timed(&fast, f);
+            let (nb, b) = timed(&slow, g);
+            let (nd, d) = timed(&fast, g);
+            for (total, (ms, n)) in totals.iter_mut().zip([(a, na), (b, nb), (d, nd)]) {
+                total.0 += ms;
+                total.1 += n;
+            }
             ta.push(a);
             tb.push(b);
             td.push(d);
@@ -355,6 +385,16 @@ fn turn_two_replies(model: &ambres_llama_cpp::LlamaCppModel, args: &Args, few_sh
         "turn 2 {mode} speed (d)/(b) = {:.3}   median per reply {:.3}",
         b / d,
         median(rdb)
+    );
+    let per_token = totals.map(|(ms, n)| ms / n.max(1) as f64);
+    println!(
+        "turn 2 {mode} per token: (a) {:.2} ms, (b) {:.2} ms, (d) {:.2} ms; like-for-like speed per token \
+         (d)/(a) = {:.3}, (d)/(b) = {:.3}",
+        per_token[0],
+        per_token[1],
+        per_token[2],
+        per_token[0] / per_token[2],
+        per_token[1] / per_token[2]
     );
 }
 

@@ -16,6 +16,8 @@ pub struct Counts {
     starts: AtomicUsize,
     steps: AtomicUsize,
     accepts: AtomicUsize,
+    batches: AtomicUsize,
+    batched: AtomicUsize,
 }
 
 impl Counts {
@@ -32,6 +34,22 @@ impl Counts {
     /// Tokens accepted into sessions.
     pub fn accepts(&self) -> usize {
         self.accepts.load(Ordering::SeqCst)
+    }
+
+    /// `accept_many` calls (fast-forward's batches).
+    pub fn batches(&self) -> usize {
+        self.batches.load(Ordering::SeqCst)
+    }
+
+    /// Tokens accepted through `accept_many` (counted in [`Counts::accepts`] too).
+    pub fn batched(&self) -> usize {
+        self.batched.load(Ordering::SeqCst)
+    }
+
+    /// Evaluations a backend that evaluates on accept makes after the prompt (llama.cpp: decodes): one
+    /// per `accept`, one per `accept_many` batch.
+    pub fn evaluations(&self) -> usize {
+        self.accepts() - self.batched() + self.batches()
     }
 
     /// Every call into the model: starts, steps and accepts.
@@ -147,11 +165,68 @@ impl<S: TokenSession> TokenSession for CountingSession<S> {
         self.inner.accept(token)
     }
 
-    /// Counts each token as an accept.
+    /// Counts each token as an accept, and the call as a batch.
     fn accept_many(&mut self, tokens: &[u32]) -> Result<()> {
         self.counts
             .accepts
             .fetch_add(tokens.len(), Ordering::SeqCst);
+        self.counts.batches.fetch_add(1, Ordering::SeqCst);
+        self.counts
+            .batched
+            .fetch_add(tokens.len(), Ordering::SeqCst);
         self.inner.accept_many(tokens)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A byte-level model whose every step scores all tokens alike.
+    #[derive(Debug)]
+    struct Flat(Arc<Vocabulary>);
+
+    struct FlatSession(Vec<f32>);
+
+    impl TokenModel for Flat {
+        type Session = FlatSession;
+        fn name(&self) -> String {
+            "flat".into()
+        }
+        fn capabilities(&self) -> Capabilities {
+            Capabilities::default()
+        }
+        fn vocabulary(&self) -> &Arc<Vocabulary> {
+            &self.0
+        }
+        fn start(&self, _messages: &[Message]) -> Result<FlatSession> {
+            Ok(FlatSession(vec![0.0; self.0.len()]))
+        }
+    }
+
+    impl TokenSession for FlatSession {
+        fn logits(&mut self) -> Result<&[f32]> {
+            Ok(&self.0)
+        }
+        fn accept(&mut self, _token: u32) -> Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn batches_count_once_as_evaluations() {
+        let model = Counting::new(Flat(Arc::new(Vocabulary::byte_level())));
+        let counts = model.counts();
+        let mut session = model.start(&[Message::user("hi")]).unwrap();
+        session.logits().unwrap();
+        session.accept(u32::from(b'a')).unwrap();
+        session.accept_many(&[98, 99, 100]).unwrap();
+        session.accept_many(&[101]).unwrap();
+        session.accept(u32::from(b'f')).unwrap();
+        assert_eq!(counts.starts(), 1);
+        assert_eq!(counts.steps(), 1);
+        assert_eq!(counts.accepts(), 6);
+        assert_eq!((counts.batches(), counts.batched()), (2, 4));
+        assert_eq!(counts.evaluations(), 4, "two accepts and two batches");
     }
 }
