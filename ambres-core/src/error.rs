@@ -161,6 +161,9 @@ pub enum Error {
         status: Option<u16>,
         /// What happened, including the server's own message when it sent one.
         message: String,
+        /// Whether sending the same request again may succeed ([`Error::is_retryable`]): set from the status
+        /// by [`Error::remote`], from what the backend knows by [`Error::with_retryable`].
+        retryable: bool,
         /// The underlying error, if any.
         #[source]
         source: Option<BoxError>,
@@ -276,17 +279,26 @@ impl Error {
     }
 
     /// Whether trying the same thing again later may succeed: a [`Error::Timeout`], or an
-    /// [`Error::Remote`] that is a transport failure (no HTTP status), a request timeout (408), rate limiting
-    /// (429) or a server error (5xx). Everything else (bad input, unsupported features, schema violations,
-    /// model files, client errors 4xx) fails the same way again.
+    /// [`Error::Remote`] whose backend says so (by default, see [`Error::remote`]: a transport failure with
+    /// no HTTP status, a request timeout (408), rate limiting (429) or a server error (5xx)). Everything
+    /// else (bad input, unsupported features, schema violations, model files, client errors 4xx) fails the
+    /// same way again.
     pub fn is_retryable(&self) -> bool {
         match self {
             Error::Timeout { .. } => true,
-            Error::Remote { status, .. } => {
-                status.is_none_or(|s| s == 408 || s == 429 || (500..600).contains(&s))
-            }
+            Error::Remote { retryable, .. } => *retryable,
             _ => false,
         }
+    }
+
+    /// Sets whether an [`Error::Remote`] is worth retrying, for a backend that knows better than the
+    /// status (a DNS failure or a malformed reply has no status and fails again); other errors are
+    /// returned unchanged.
+    pub fn with_retryable(mut self, yes: bool) -> Self {
+        if let Error::Remote { retryable, .. } = &mut self {
+            *retryable = yes;
+        }
+        self
     }
 
     /// An [`Error::InvalidSchema`] at JSON pointer `pointer`.
@@ -356,7 +368,8 @@ impl Error {
         }
     }
 
-    /// An [`Error::Remote`], with the HTTP status when the server answered.
+    /// An [`Error::Remote`], with the HTTP status when the server answered; retryable when there is no
+    /// status (a transport failure) or it is 408, 429 or 5xx ([`Error::with_retryable`] overrides it).
     pub fn remote(
         status: Option<u16>,
         message: impl Into<String>,
@@ -365,6 +378,7 @@ impl Error {
         Error::Remote {
             status,
             message: message.into(),
+            retryable: status.is_none_or(|s| s == 408 || s == 429 || (500..600).contains(&s)),
             source,
         }
     }
@@ -405,17 +419,14 @@ mod tests {
 
     #[test]
     fn retryable_errors_are_transient_ones() {
-        let remote = |status| Error::Remote {
-            status,
-            message: "x".into(),
-            source: None,
-        };
+        let remote = |status| Error::remote(status, "x", None);
         for retryable in [
             remote(None),
             remote(Some(408)),
             remote(Some(429)),
             remote(Some(500)),
             remote(Some(503)),
+            remote(Some(400)).with_retryable(true),
             Error::Timeout {
                 what: "chat".into(),
                 after: Duration::from_secs(1),
@@ -427,6 +438,7 @@ mod tests {
             remote(Some(400)),
             remote(Some(401)),
             remote(Some(404)),
+            remote(None).with_retryable(false),
             Error::invalid_request("max_tokens", "must be at least 1"),
             Error::unsupported("images"),
             Error::config("bad"),

@@ -155,6 +155,7 @@ impl Failure {
 
     /// The public error, after `attempts` requests.
     pub(crate) fn into_error(self, attempts: u32) -> Error {
+        let retryable = self.retryable();
         let message = if attempts > 1 {
             format!("{} (after {attempts} attempts)", self.message)
         } else {
@@ -169,6 +170,7 @@ impl Failure {
                 source: self.source,
             })),
         )
+        .with_retryable(retryable)
     }
 }
 
@@ -394,5 +396,27 @@ mod tests {
             }
         ));
         assert_eq!(failure_kind(&Error::config("x")), None);
+    }
+
+    #[test]
+    fn errors_are_retryable_as_their_kind_says() {
+        for (kind, status, retryable) in [
+            (FailureKind::HttpStatus, Some(503), true),
+            (FailureKind::HttpStatus, Some(400), false),
+            (FailureKind::ConnectionRefused, None, true),
+            (FailureKind::ConnectionClosed, None, true),
+            (FailureKind::DnsFailure, None, false),
+            (FailureKind::InvalidBody, None, false),
+            (FailureKind::NoChoices, None, false),
+            (FailureKind::Refused, None, false),
+            (FailureKind::MissingLogprobs, None, false),
+        ] {
+            let mut failure = Failure::new(kind, "x");
+            if let Some(status) = status {
+                failure = failure.with_status(status);
+            }
+            let error = failure.into_error(1);
+            assert_eq!(error.is_retryable(), retryable, "{kind} {status:?}");
+        }
     }
 }
