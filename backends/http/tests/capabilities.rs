@@ -66,22 +66,6 @@ fn as_vllm(server: &FaultServer) {
     );
 }
 
-/// Routes that make the fault server look like Ollama at `version`.
-fn as_ollama(server: &FaultServer, version: &str) {
-    server
-        .route(
-            "/v1/models",
-            Canned::json(
-                200,
-                json!({"data": [{"id": "llava:7b", "owned_by": "library"}]}),
-            ),
-        )
-        .route(
-            "/api/version",
-            Canned::json(200, json!({"version": version})),
-        );
-}
-
 #[tokio::test]
 async fn a_client_built_without_a_kind_claims_no_logprobs_and_refuses_before_probing() {
     let server = letter_server().await;
@@ -128,7 +112,7 @@ async fn connect_detects_first_and_the_capabilities_never_change() {
     // Ollama before 0.12.11 gives none: refused up front, with the reason.
     for version in ["0.12.10", "0.0.0"] {
         let old = letter_server().await;
-        as_ollama(&old, version);
+        old.imitate_ollama(version);
         let vlm = bounded(builder(&old).connect()).await.unwrap();
         assert_eq!(bounded(vlm.detect()).await.unwrap(), ServerKind::Ollama);
         assert!(!vlm.capabilities().logprobs(), "{version}");
@@ -139,7 +123,7 @@ async fn connect_detects_first_and_the_capabilities_never_change() {
 
     // From 0.12.11 on it does.
     let current = letter_server().await;
-    as_ollama(&current, "0.12.11");
+    current.imitate_ollama("0.12.11");
     let vlm = bounded(builder(&current).connect()).await.unwrap();
     assert!(vlm.capabilities().logprobs());
     assert!(!vlm.capabilities().regex());
@@ -167,7 +151,7 @@ async fn the_logprobs_setting_overrides_the_kind_and_detection() {
 
     // It also wins over a detected old Ollama.
     let old = letter_server().await;
-    as_ollama(&old, "0.11.0");
+    old.imitate_ollama("0.11.0");
     let vlm = bounded(builder(&old).with_logprobs(Some(true)).connect())
         .await
         .unwrap();

@@ -49,18 +49,7 @@ ambres_test_support::vlm_conformance!(make;
 /// log-probability request is refused without reaching the server's chat endpoint.
 async fn make_detected_old_ollama() -> Option<Target> {
     let server = Arc::new(FaultServer::start(Step::Reply(Canned::completion("{}"))).await);
-    server
-        .route(
-            "/v1/models",
-            Canned::json(
-                200,
-                serde_json::json!({"data": [{"id": "llava:7b", "owned_by": "library"}]}),
-            ),
-        )
-        .route(
-            "/api/version",
-            Canned::json(200, serde_json::json!({"version": "0.12.10"})),
-        );
+    server.imitate_ollama("0.12.10");
     let vlm = HttpVlm::builder()
         .with_base_url(server.base_url())
         .with_timeout(Duration::from_secs(10))

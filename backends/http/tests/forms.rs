@@ -284,18 +284,7 @@ async fn detects_llama_server_by_owner_and_by_props() {
 #[tokio::test]
 async fn detects_ollama_and_falls_back_to_openai() {
     let server = ok_server().await;
-    server
-        .route(
-            "/v1/models",
-            Canned::json(
-                200,
-                json!({"data": [{"id": "llava:7b", "owned_by": "library"}]}),
-            ),
-        )
-        .route(
-            "/api/version",
-            Canned::json(200, json!({"version": "0.12.11"})),
-        );
+    server.imitate_ollama("0.12.11");
     let vlm = auto(&server);
     assert_eq!(bounded(vlm.detect()).await.unwrap(), ServerKind::Ollama);
     assert_eq!(bounded(vlm.model()).await.unwrap(), "llava:7b");

@@ -226,6 +226,22 @@ impl FaultServer {
         self
     }
 
+    /// Answers the probes as Ollama at `version` does: `/v1/models` listing `llava:7b` (owned by
+    /// `library`) and `/api/version`.
+    pub fn imitate_ollama(&self, version: &str) -> &Self {
+        self.route(
+            "/v1/models",
+            Canned::json(
+                200,
+                json!({"data": [{"id": "llava:7b", "owned_by": "library"}]}),
+            ),
+        )
+        .route(
+            "/api/version",
+            Canned::json(200, json!({ "version": version })),
+        )
+    }
+
     /// How many chat requests arrived.
     pub fn chat_hits(&self) -> usize {
         self.state.chat_hits.load(Ordering::SeqCst)
