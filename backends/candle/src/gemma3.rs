@@ -11,6 +11,7 @@
 //! `rope.freq_base` on the global layers, 10,000 on the sliding ones); every sixth layer global, the others
 //! attending to the last `attention.sliding_window` positions; grouped-query attention scaled by 1/√head;
 //! a GELU-gated feed-forward; the output layer tied to the embeddings when the GGUF has no `output.weight`.
+//! The embedding table stays quantized (rows dequantized on lookup, as llama.cpp does).
 //! Norm weights are used as stored (GGUF conversion already adds Gemma's 1 to them).
 
 use candle_core::quantized::{QMatMul, gguf_file};
@@ -79,7 +80,9 @@ struct Layer {
 /// Gemma 3 weights with their KV cache. Cloning shares the weights and the cache tensors (a snapshot).
 #[derive(Clone, Debug)]
 pub(crate) struct Gemma3 {
-    embeddings: Tensor,
+    /// The embedding table, kept quantized: rows are dequantized as tokens look them up (a dequantized
+    /// table of Gemma 3 270M is 671 MB of F32).
+    embeddings: QMatMul,
     embedding_scale: f64,
     layers: Vec<Layer>,
     norm: RmsNorm,
@@ -128,12 +131,12 @@ impl Gemma3 {
         let tensor = |name: &str, reader: &mut R| content.tensor(reader, name, device);
         let global = Rotary::new(head_dim, global_base, max_positions, device)?;
         let local = Rotary::new(head_dim, LOCAL_ROPE_BASE, max_positions, device)?;
-        let embedding_q = tensor("token_embd.weight", reader)?;
-        let embeddings = embedding_q.dequantize(device)?;
+        let embeddings = QMatMul::from_qtensor(tensor("token_embd.weight", reader)?)?;
         let norm = RmsNorm::from_qtensor(tensor("output_norm.weight", reader)?, eps)?;
         let output = match tensor("output.weight", reader) {
             Ok(t) => QMatMul::from_qtensor(t)?,
-            Err(_) => QMatMul::from_qtensor(embedding_q)?,
+            // Tied: the same quantized tensor (shared, not copied).
+            Err(_) => embeddings.clone(),
         };
         let mut layers = Vec::with_capacity(blocks);
         for i in 0..blocks {
