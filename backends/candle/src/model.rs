@@ -93,7 +93,18 @@ impl CandleBuilder {
         self
     }
 
-    /// Tokens per forward pass while evaluating a prompt. Default [`DEFAULT_BATCH_SIZE`].
+    /// Tokens per forward pass while evaluating a prompt or a batch of forced tokens
+    /// (`TokenSession::accept_many`). Default [`DEFAULT_BATCH_SIZE`].
+    ///
+    /// candle is not batch-invariant: a sequence evaluated in batches gives logits that differ from the
+    /// same sequence evaluated one token at a time by float noise (up to about 1 on logits of magnitude
+    /// 10–20 on SmolLM2 and Gemma 3). candle picks its kernels by the number of rows: on x86 with AVX-512
+    /// VNNI, Q6_K weights go through repacked tiles for several rows and a compact product for one, and Q4_K
+    /// through AMX tiles from 32 rows; SmolLM2's Q4_1 product is the same for every row, so there the
+    /// difference must come from the F32 parts (attention), not located yet. 8-bit activation quantization
+    /// can turn a last-bit difference into a different rounding. A batch size of 1 makes every evaluation the
+    /// one-token path, so results do not depend on how a sequence was split (prompt evaluation is then
+    /// slower).
     pub fn with_batch_size(mut self, tokens: usize) -> Self {
         self.batch_size = tokens;
         self
