@@ -231,7 +231,7 @@ fn the_ambres_dialogue_runs_on_both_backends() {
 
 /// Parity with llama.cpp on the same file over three of the 50 tasks (three scenes and templates):
 /// greedy turns 1 and 2 (turn 2 on candle's turn-1 reply, so both see one prompt), and the first-step
-/// logits' top-1, top-10 sets and largest difference. Prints the figures.
+/// logits' top-1, top-10 sets and largest difference. Prints the figures and checks the robust ones.
 #[test]
 fn greedy_turns_and_first_step_logits_against_llama_cpp() {
     let Some((candle, llama)) = both() else {
@@ -283,4 +283,9 @@ fn greedy_turns_and_first_step_logits_against_llama_cpp() {
          alone {same1}/3); first-step top-1 equal {top1}/3, top-10 sets equal {top10}/3; largest first-step \
          logit difference {worst:.4}"
     );
+    // Measured: 2/3, top-1 3/3, 1.30 (candle against itself, batch 512 against batch 1: up to 1.05).
+    // candle-transformers' own Gemma 3 module (SiLU gate) gave a 9.0 difference and another top-1.
+    assert_eq!(top1, 3, "the first greedy token agrees on every task");
+    assert!(worst < 2.0, "first-step logits differ by {worst}");
+    assert!(same1 >= 2, "turn 1 agrees on {same1} of 3 tasks");
 }
