@@ -486,22 +486,33 @@ impl TokenIndex {
 
     /// The largest distance to a complete text after any allowed non-EOS token at `cursor` (whose allowed
     /// tokens are `mask`); cached per state (one pass over the state's allowed tokens the first time).
+    ///
+    /// Like [`TokenIndex::filter_within`], it clears a limit the walks hit, so that no later step reports
+    /// it. None is expected: `mask` is the state's mask, whose walk built every transition these tokens
+    /// take (the lazy automaton keeps them), so the tests cannot reach one; should one occur, the answer
+    /// is `u32::MAX` (no shortcut: the caller narrows token by token) and is not cached.
     pub(crate) fn max_next_distance(&self, cursor: Cursor, mask: &TokenMask) -> u32 {
         let compute = || {
             let mut dfa = self.lock_dfa();
-            mask.iter_ones()
+            let most = mask
+                .iter_ones()
                 .filter(|&t| !self.vocabulary.is_eos(t))
                 .map(|t| self.distance_after(&mut dfa, cursor, t))
                 .max()
-                .unwrap_or(0)
+                .unwrap_or(0);
+            dfa.take_failure().is_none().then_some(most)
         };
         if cursor.initial {
-            return compute();
+            return compute().unwrap_or(u32::MAX);
         }
-        *self
-            .max_next_distance
-            .cell(cursor.state as usize)
-            .get_or_init(compute)
+        let cell = self.max_next_distance.cell(cursor.state as usize);
+        if let Some(&known) = cell.get() {
+            return known;
+        }
+        match compute() {
+            Some(most) => *cell.get_or_init(|| most),
+            None => u32::MAX,
+        }
     }
 
     /// The fewest bytes to a complete text after the allowed, non-EOS `token` at `cursor` (`u32::MAX` if
@@ -539,6 +550,8 @@ impl TokenIndex {
         })
     }
 
+    /// The narrowing masks of [`TokenIndex::narrowed`]. A limit the walks hit (not expected, see
+    /// [`TokenIndex::max_next_distance`]) is cleared and gives `None` (the caller filters token by token).
     fn narrowing_of(&self, cursor: Cursor, allowed: &TokenMask) -> Option<Narrowing> {
         let mut eos_only = TokenMask::new(allowed.len());
         let mut by_distance: Vec<(u32, u32)> = Vec::new();
@@ -550,7 +563,11 @@ impl TokenIndex {
                 by_distance.push((self.distance_after(&mut dfa, cursor, token), token));
             }
         }
+        let failed = dfa.take_failure().is_some();
         drop(dfa);
+        if failed {
+            return None;
+        }
         by_distance.sort_unstable();
         let distinct = by_distance.chunk_by(|a, b| a.0 == b.0).count();
         if distinct > MAX_NARROWING_MASKS {

@@ -1,5 +1,6 @@
 //! Objects and arrays.
 
+use super::ANY_KEY_ORDER_MAX_MEMBERS;
 use super::compile::Compiler;
 use super::keywords::unsupported;
 use super::literal;
@@ -13,7 +14,7 @@ const MAX_UNIQUE_DOMAIN: usize = 5;
 
 /// The largest `minContains` compiled (its regex holds that many copies of the element).
 const MAX_MIN_CONTAINS: u64 = 8;
-use crate::Result;
+use crate::{Error, Result};
 
 impl<'a> Compiler<'a> {
     /// The regex for extra keys' values: `None` when extra keys are not allowed.
@@ -271,7 +272,8 @@ impl<'a> Compiler<'a> {
 
     /// The members of an object in any order (each at most once, the required ones all present), then any
     /// number of `extra` members: one alternative per member that comes first, then recursively over the
-    /// members left (memoised per set; the text still lists every order, about `n!·n` member copies).
+    /// members left (memoised per set; the text still lists every order, about `n!·n` member copies). More
+    /// than [`ANY_KEY_ORDER_MAX_MEMBERS`] members: [`Error::LimitExceeded`] `any_key_order`.
     /// Out of line: see [`Compiler::object_members`].
     #[inline(never)]
     fn any_order(&self, members: &[(String, bool)], extra: Option<&str>) -> Result<String> {
@@ -284,7 +286,21 @@ impl<'a> Compiler<'a> {
             .filter(|(_, (_, r))| *r)
             .fold(0usize, |mask, (i, _)| mask | 1 << i);
         // `from[mask]`: one member of `mask` first, then the rest of `mask` (all of its required ones).
-        let full = (1usize << members.len()) - 1;
+        // Capped: the text grows as `n!·n`, `from` as `2^n` (and `1 << 64` overflows).
+        let full = u32::try_from(members.len())
+            .ok()
+            .filter(|&n| n as usize <= ANY_KEY_ORDER_MAX_MEMBERS)
+            .and_then(|n| 1usize.checked_shl(n))
+            .map(|subsets| subsets - 1)
+            .ok_or_else(|| Error::LimitExceeded {
+                limit: "any_key_order",
+                detail: format!(
+                    "an object with {} members and SchemaOptions::with_any_key_order({}): any key \
+                     order is supported for at most {ANY_KEY_ORDER_MAX_MEMBERS} members",
+                    members.len(),
+                    self.options.any_key_order
+                ),
+            })?;
         let mut from: Vec<String> = vec![String::new(); full + 1];
         for mask in 1..=full {
             let mut alts = Vec::new();

@@ -1,5 +1,7 @@
 //! `oneOf` is compiled as `anyOf` only when no value can satisfy two branches, proved from the schemas (not
-//! from the regexes, which may be narrower than the schemas).
+//! from the regexes, which may be narrower than the schemas). A proof uses only over-approximations of a
+//! branch's values: the types a narrowing left out count (`Norm::over_types`), and a pruned `$ref`
+//! allows anything.
 
 use serde_json::Value;
 
@@ -69,7 +71,7 @@ impl<'a> Compiler<'a> {
                 closed: None,
             });
         }
-        let types = norm.effective_types();
+        let types = norm.over_types();
         let mut tags = Vec::new();
         if TypeSet::OBJECT.or(types) == TypeSet::OBJECT {
             for name in &norm.required {
@@ -90,7 +92,7 @@ impl<'a> Compiler<'a> {
             None => false,
             Some(conj) => {
                 let extra = self.normalize_conj(conj)?;
-                extra.effective_types().is_empty() && !extra.pruned
+                extra.over_types().is_empty() && !extra.pruned
             }
         };
         Ok(Summary {

@@ -89,6 +89,12 @@ use std::sync::Arc;
 use super::Whitespace;
 use crate::{Error, Result};
 
+/// The most members (listed or required properties) of one object that [`SchemaOptions::any_key_order`]
+/// accepts in any order: the regex lists every order (about `n!·n` member copies, 332 KB for six string
+/// properties) and the compiler keeps one alternation per subset of the members (`2^n`). An object with
+/// more members, where the option would apply, fails with [`Error::LimitExceeded`] `any_key_order`.
+pub const ANY_KEY_ORDER_MAX_MEMBERS: usize = 8;
+
 /// How [`schema_to_regex`] compiles a schema. Build it with [`Default`] and the `with_*` setters.
 #[derive(Clone, Debug, PartialEq)]
 #[non_exhaustive]
@@ -188,7 +194,8 @@ impl SchemaOptions {
         self.any_key_order
     }
 
-    /// Sets [`SchemaOptions::any_key_order`].
+    /// Sets [`SchemaOptions::any_key_order`]. An object with more than [`ANY_KEY_ORDER_MAX_MEMBERS`]
+    /// members that the option would cover fails with [`Error::LimitExceeded`] `any_key_order`.
     pub fn with_any_key_order(mut self, max_properties: usize) -> Self {
         self.any_key_order = max_properties;
         self

@@ -203,6 +203,11 @@ pub(super) struct Norm<'a> {
     pub any_of: Vec<Vec<SRef<'a>>>,
     /// A `$ref` was cut off at the recursion limit.
     pub pruned: bool,
+    /// Types a narrowing left out of `types` although the schema allows values of them (`not` of a type
+    /// set with `integer` and without `number` drops numbers with a fraction): `types` is then an
+    /// under-approximation, and proofs about every valid value (`oneOf` disjointness) add these back
+    /// through [`Norm::over_types`].
+    pub widened: TypeSet,
 }
 
 impl<'a> Norm<'a> {
@@ -233,6 +238,7 @@ impl<'a> Norm<'a> {
             pattern_props: None,
             any_of: Vec::new(),
             pruned: false,
+            widened: TypeSet::EMPTY,
         }
     }
 
@@ -264,6 +270,12 @@ impl<'a> Norm<'a> {
                 t
             }
         }
+    }
+
+    /// At least the types every value valid for the schema can have: [`Norm::effective_types`] with the
+    /// types a narrowing left out added back (for proofs that must over-approximate).
+    pub fn over_types(&self) -> TypeSet {
+        self.effective_types().or(self.widened)
     }
 
     /// Whether keywords restrict values of type `t` (one member of [`TypeSet`]).
@@ -450,6 +462,7 @@ impl<'a> Norm<'a> {
             pattern_props,
             any_of,
             pruned: self.pruned || other.pruned,
+            widened: self.widened.or(other.widened),
         }
     }
 }
@@ -561,13 +574,16 @@ impl<'a> Compiler<'a> {
             [] => Ok(Norm::none()),
             ["type"] => {
                 let mut types = parse_type(&map["type"], &inner("type"))?.complement();
+                let mut widened = TypeSet::EMPTY;
                 // Numbers with a fraction but no integers: the number regexes cannot tell them apart, so
-                // numbers are left out (a narrowing).
+                // numbers are left out (a narrowing, recorded in `widened` for the disjointness proofs).
                 if types.intersects(TypeSet::FRACTION) && !types.intersects(TypeSet::INTEGER) {
+                    widened = TypeSet::FRACTION;
                     types = types.and(TypeSet::FRACTION.complement());
                 }
                 Ok(Norm {
                     types,
+                    widened,
                     ..Norm::any()
                 })
             }

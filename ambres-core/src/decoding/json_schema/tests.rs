@@ -1254,3 +1254,113 @@ fn any_key_order_accepts_every_order_and_nothing_invalid() {
     // More members than the option allows: schema order.
     assert!(!checker_with(schema, &options)(r#"{"b":"s","a":1}"#));
 }
+
+/// `oneOf` whose branches include `not` (of every decidable kind) and simple schemas: whatever compiles
+/// never accepts a value the `jsonschema` oracle rejects. The disjointness proof must use what a branch
+/// allows, not the narrower regex of `not {type: integer}` (which leaves numbers with a fraction out).
+#[test]
+fn one_of_with_not_branches_is_sound_against_the_oracle() {
+    let values = [
+        "null",
+        "true",
+        "1",
+        "-3",
+        "1.5",
+        r#""s""#,
+        "[]",
+        "{}",
+        r#"{"a":1}"#,
+        r#"{"a":1.5}"#,
+    ];
+    let nots = [
+        json!({"type": "integer"}),
+        json!({"type": ["integer", "null"]}),
+        json!({"type": "number"}),
+        json!({"type": "string"}),
+        json!({"type": ["null", "boolean", "object", "array", "string", "integer"]}),
+        json!({"required": ["a"]}),
+        json!({"anyOf": [{"type": "integer"}, {"type": "string"}]}),
+    ];
+    let mut others: Vec<serde_json::Value> = vec![
+        json!({"type": "number"}),
+        json!({"type": "integer"}),
+        json!({"type": "string"}),
+        json!({"const": 1.5}),
+        json!({"enum": [1.5, "s"]}),
+        json!({"type": "object", "required": ["a"]}),
+        json!({"type": "object", "properties": {"a": {}}, "additionalProperties": {"not": {"type": "integer"}}}),
+    ];
+    others.extend(nots.iter().map(|n| json!({"not": n})));
+    let mut compiled = 0;
+    for not in &nots {
+        for other in &others {
+            for schema in [
+                json!({"oneOf": [{"not": not}, other]}),
+                json!({"oneOf": [other, {"not": not}]}),
+                json!({"type": "object", "properties": {"a": {"oneOf": [{"not": not}, other]}}}),
+            ] {
+                let oracle = jsonschema::validator_for(&schema).unwrap();
+                match super::schema_to_regex(&schema, &SchemaOptions::default()) {
+                    Ok(_) => compiled += 1,
+                    Err(Error::UnsupportedSchemaKeyword { .. } | Error::InvalidSchema { .. }) => {
+                        continue;
+                    }
+                    Err(e) => panic!("{schema}: {e:?}"),
+                }
+                let check = checker(schema.clone());
+                for text in values {
+                    let valid = oracle.is_valid(&serde_json::from_str(text).unwrap());
+                    assert!(!check(text) || valid, "{schema} accepts the invalid {text}");
+                }
+            }
+        }
+    }
+    // The disjoint pairs (`not integer` and `integer`, `not string` and `string`, ...) still compile.
+    assert!(compiled >= 10, "only {compiled} schemas compiled");
+}
+
+#[test]
+fn one_of_not_integer_and_number_is_refused() {
+    // Regression: `1.5` matches both branches, so the schema rejects it; proving the branches disjoint
+    // from the narrowed `not integer` (no numbers) compiled it as `anyOf`, which accepted `1.5`.
+    unsupported_at(
+        json!({"oneOf": [{"not": {"type": "integer"}}, {"type": "number"}]}),
+        "oneOf",
+        "",
+    );
+    // Exactly complementary branches are still disjoint.
+    assert_language(
+        json!({"oneOf": [{"not": {"type": "integer"}}, {"type": "integer"}]}),
+        &["1", "null", r#""s""#],
+        &[],
+    );
+}
+
+#[test]
+fn any_key_order_over_its_member_limit_is_a_typed_error() {
+    for (count, n) in [(64usize, 64usize), (64, usize::MAX), (30, 1000), (30, 30)] {
+        let props: serde_json::Map<String, serde_json::Value> = (0..count)
+            .map(|i| (format!("p{i}"), json!({"type": "integer"})))
+            .collect();
+        let names: Vec<String> = props.keys().cloned().collect();
+        let schema = json!({"type": "object", "properties": props, "required": names});
+        let options = SchemaOptions::default().with_any_key_order(n);
+        match super::schema_to_regex(&schema, &options) {
+            Err(Error::LimitExceeded { limit, detail }) => {
+                assert_eq!(limit, "any_key_order", "{count} members: {detail}");
+                assert!(detail.contains(&count.to_string()), "{detail}");
+                assert!(
+                    detail.contains(&ANY_KEY_ORDER_MAX_MEMBERS.to_string()),
+                    "{detail}"
+                );
+            }
+            other => panic!("{count} members, any_key_order {n}: {other:?}"),
+        }
+    }
+    // Below the cap the option still works, and an option above the cap is fine for small objects.
+    let schema =
+        json!({"type": "object", "properties": {"a": {}, "b": {}}, "required": ["a", "b"]});
+    let options = SchemaOptions::default().with_any_key_order(usize::MAX);
+    let check = checker_with(schema, &options);
+    assert!(check(r#"{"b":1,"a":2}"#) && check(r#"{"a":1,"b":2}"#) && !check("{}"));
+}
