@@ -280,11 +280,6 @@ impl<'a> Compiler<'a> {
         let ws = &self.ws;
         let sep = format!("{ws},{ws}");
         let tail = extra.map_or(String::new(), |e| format!("(?:{sep}{e})*"));
-        let required = members
-            .iter()
-            .enumerate()
-            .filter(|(_, (_, r))| *r)
-            .fold(0usize, |mask, (i, _)| mask | 1 << i);
         // `from[mask]`: one member of `mask` first, then the rest of `mask` (all of its required ones).
         // Capped: the text grows as `n!·n`, `from` as `2^n` (and `1 << 64` overflows).
         let full = u32::try_from(members.len())
@@ -301,6 +296,11 @@ impl<'a> Compiler<'a> {
                     self.options.any_key_order
                 ),
             })?;
+        let required = members
+            .iter()
+            .enumerate()
+            .filter(|(_, (_, r))| *r)
+            .fold(0usize, |mask, (i, _)| mask | 1 << i);
         let mut from: Vec<String> = vec![String::new(); full + 1];
         for mask in 1..=full {
             let mut alts = Vec::new();

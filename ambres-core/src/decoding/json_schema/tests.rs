@@ -1338,7 +1338,13 @@ fn one_of_not_integer_and_number_is_refused() {
 
 #[test]
 fn any_key_order_over_its_member_limit_is_a_typed_error() {
-    for (count, n) in [(64usize, 64usize), (64, usize::MAX), (30, 1000), (30, 30)] {
+    for (count, n) in [
+        (64usize, 64usize),
+        (64, usize::MAX),
+        (65, 65),
+        (30, 1000),
+        (30, 30),
+    ] {
         let props: serde_json::Map<String, serde_json::Value> = (0..count)
             .map(|i| (format!("p{i}"), json!({"type": "integer"})))
             .collect();
