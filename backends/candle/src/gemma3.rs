@@ -11,9 +11,15 @@
 //! `rope.freq_base` on the global layers, 10,000 on the sliding ones); every sixth layer global, the others
 //! attending to the last `attention.sliding_window` positions; grouped-query attention scaled by 1/√head;
 //! a GELU-gated feed-forward; the output layer tied to the embeddings when the GGUF has no `output.weight`.
+//! A zero `block_count` or `attention.sliding_window`, and an unreadable `output.weight` or
+//! `rope.freq_base`, are load errors. Files with rotary scaling (Gemma 3 4B, 12B, 27B) are refused as
+//! unsupported ([`refuse_unsupported`]): this module loads Gemma 3 270M and 1B.
 //! The embedding table stays quantized (rows dequantized on lookup, as llama.cpp does).
 //! Norm weights are used as stored (GGUF conversion already adds Gemma's 1 to them).
 
+use std::path::Path;
+
+use ambres_core::Error;
 use candle_core::quantized::{QMatMul, gguf_file};
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 use candle_transformers::quantized_nn::RmsNorm;
@@ -22,6 +28,35 @@ use candle_transformers::quantized_nn::RmsNorm;
 const SLIDING_WINDOW_PATTERN: usize = 6;
 /// Rotary base of the sliding-window layers.
 const LOCAL_ROPE_BASE: f32 = 10_000.0;
+/// Rotary base of the global layers when the GGUF has no `gemma3.rope.freq_base`.
+const DEFAULT_GLOBAL_ROPE_BASE: f32 = 1_000_000.0;
+
+/// Refuses the Gemma 3 GGUFs this module would load but compute wrongly: those with linear rotary scaling
+/// (`gemma3.rope.scaling.factor` present and not 1, 8 on Gemma 3 4B, 12B and 27B). llama.cpp applies the
+/// scaling on the global layers and, on the 27B, scales queries by 1/√(embedding_length / head_count)
+/// instead of 1/√head_dim; this module implements neither. Gemma 3 270M and 1B carry no scaling and load.
+///
+/// # Errors
+/// [`Error::Unsupported`] for a scaled file; [`Error::ModelFile`] when the factor is not a number.
+pub(crate) fn refuse_unsupported(
+    content: &gguf_file::Content,
+    path: &Path,
+) -> std::result::Result<(), Error> {
+    let Some(value) = content.metadata.get("gemma3.rope.scaling.factor") else {
+        return Ok(());
+    };
+    let factor = value
+        .to_f32()
+        .map_err(|e| Error::model_file(path, format!("`gemma3.rope.scaling.factor`: {e}")))?;
+    if factor != 1.0 {
+        return Err(Error::unsupported(format!(
+            "{}: Gemma 3 with rotary scaling (`gemma3.rope.scaling.factor` = {factor}, as in Gemma 3 4B, \
+             12B and 27B): the candle backend loads Gemma 3 270M and 1B, which have none",
+            path.display()
+        )));
+    }
+    Ok(())
+}
 
 /// Sine and cosine tables of one rotary base, for positions `0..max_positions`.
 #[derive(Clone, Debug)]
@@ -116,9 +151,21 @@ impl Gemma3 {
         let head_dim = key("attention.key_length")?.to_u32()? as usize;
         let eps = f64::from(key("attention.layer_norm_rms_epsilon")?.to_f32()?);
         let window = key("attention.sliding_window")?.to_u32()? as usize;
-        let global_base = key("rope.freq_base")
-            .and_then(|v| v.to_f32())
-            .unwrap_or(1_000_000.0);
+        // Absent: Gemma 3's global base; present, it must be a number.
+        let global_base = match content.metadata.get("gemma3.rope.freq_base") {
+            None => DEFAULT_GLOBAL_ROPE_BASE,
+            Some(v) => v
+                .to_f32()
+                .map_err(|e| candle_core::Error::Msg(format!("`gemma3.rope.freq_base`: {e}")))?,
+        };
+        if blocks == 0 {
+            candle_core::bail!("`gemma3.block_count` is 0: the model has no layers");
+        }
+        if window == 0 {
+            candle_core::bail!(
+                "`gemma3.attention.sliding_window` is 0: the sliding layers would see no position"
+            );
+        }
         if heads == 0
             || kv_heads == 0
             || !heads.is_multiple_of(kv_heads)
@@ -133,10 +180,12 @@ impl Gemma3 {
         let local = Rotary::new(head_dim, LOCAL_ROPE_BASE, max_positions, device)?;
         let embeddings = QMatMul::from_qtensor(tensor("token_embd.weight", reader)?)?;
         let norm = RmsNorm::from_qtensor(tensor("output_norm.weight", reader)?, eps)?;
-        let output = match tensor("output.weight", reader) {
-            Ok(t) => QMatMul::from_qtensor(t)?,
-            // Tied: the same quantized tensor (shared, not copied).
-            Err(_) => embeddings.clone(),
+        // Tied only when the file has no `output.weight` (the same quantized tensor, shared, not copied);
+        // one that is there but unreadable is an error.
+        let output = if content.tensor_infos.contains_key("output.weight") {
+            QMatMul::from_qtensor(tensor("output.weight", reader)?)?
+        } else {
+            embeddings.clone()
         };
         let mut layers = Vec::with_capacity(blocks);
         for i in 0..blocks {
@@ -346,6 +395,176 @@ mod tests {
             [vec![1, 0, 0], vec![1, 1, 0], vec![0, 1, 1]]
         );
         assert_eq!(visible(&local, 1, 4), [vec![0, 0, 0, 1, 1]]);
+    }
+
+    /// A one-layer Gemma 3 GGUF (width 2, one head of size 2, vocabulary 5, F32 weights) at `dir/name`,
+    /// with `metadata` changed by `edit`; `output.weight` is the last tensor when `output` is set.
+    fn tiny_gguf(
+        dir: &Path,
+        name: &str,
+        output: bool,
+        edit: impl FnOnce(&mut Vec<(String, gguf_file::Value)>),
+    ) -> std::path::PathBuf {
+        use candle_core::quantized::{GgmlDType, QTensor};
+        use gguf_file::Value;
+        let mut metadata: Vec<(String, Value)> = vec![
+            (
+                "general.architecture".into(),
+                Value::String("gemma3".into()),
+            ),
+            ("gemma3.attention.head_count".into(), Value::U32(1)),
+            ("gemma3.attention.head_count_kv".into(), Value::U32(1)),
+            ("gemma3.block_count".into(), Value::U32(1)),
+            ("gemma3.embedding_length".into(), Value::U32(2)),
+            ("gemma3.attention.key_length".into(), Value::U32(2)),
+            (
+                "gemma3.attention.layer_norm_rms_epsilon".into(),
+                Value::F32(1e-6),
+            ),
+            ("gemma3.attention.sliding_window".into(), Value::U32(4)),
+            ("gemma3.rope.freq_base".into(), Value::F32(1_000_000.0)),
+        ];
+        edit(&mut metadata);
+        let weight = |shape: &[usize], seed: f32| {
+            let n: usize = shape.iter().product();
+            let values: Vec<f32> = (0..n).map(|i| ((i as f32 + seed) * 0.37).sin()).collect();
+            let t = Tensor::from_vec(values, shape, &Device::Cpu).unwrap();
+            QTensor::quantize(&t, GgmlDType::F32).unwrap()
+        };
+        let mut tensors = vec![
+            ("token_embd.weight".to_owned(), weight(&[5, 2], 0.0)),
+            ("output_norm.weight".to_owned(), weight(&[2], 1.0)),
+        ];
+        for (name, shape) in [
+            ("attn_q", &[2, 2][..]),
+            ("attn_k", &[2, 2]),
+            ("attn_v", &[2, 2]),
+            ("attn_output", &[2, 2]),
+            ("attn_q_norm", &[2]),
+            ("attn_k_norm", &[2]),
+            ("attn_norm", &[2]),
+            ("post_attention_norm", &[2]),
+            ("ffn_norm", &[2]),
+            ("post_ffw_norm", &[2]),
+            ("ffn_gate", &[4, 2]),
+            ("ffn_up", &[4, 2]),
+            ("ffn_down", &[2, 4]),
+        ] {
+            let seed = tensors.len() as f32;
+            tensors.push((format!("blk.0.{name}.weight"), weight(shape, seed)));
+        }
+        if output {
+            tensors.push(("output.weight".to_owned(), weight(&[5, 2], 9.0)));
+        }
+        let path = dir.join(name);
+        let mut file = std::fs::File::create(&path).unwrap();
+        let metadata: Vec<(&str, &Value)> = metadata.iter().map(|(k, v)| (k.as_str(), v)).collect();
+        let tensors: Vec<(&str, &QTensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
+        gguf_file::write(&mut file, &metadata, &tensors).unwrap();
+        path
+    }
+
+    fn load(path: &Path) -> std::result::Result<crate::text::TextWeights, Error> {
+        crate::text::TextWeights::load(crate::gguf::GgufFile::open(path)?, 16, &Device::Cpu)
+    }
+
+    fn set(metadata: &mut [(String, gguf_file::Value)], key: &str, value: gguf_file::Value) {
+        metadata.iter_mut().find(|(k, _)| k == key).unwrap().1 = value;
+    }
+
+    #[test]
+    fn a_tiny_gemma3_gguf_loads_and_gives_finite_logits() {
+        let dir = tempfile::tempdir().unwrap();
+        for (name, output) in [("tied.gguf", false), ("untied.gguf", true)] {
+            let mut weights = load(&tiny_gguf(dir.path(), name, output, |_| {})).unwrap();
+            let logits = weights.forward(&[1, 2, 3], 0, &Device::Cpu).unwrap();
+            assert_eq!(logits.len(), 5, "{name}");
+            assert!(logits.iter().all(|v| v.is_finite()), "{name}: {logits:?}");
+        }
+        // Without `rope.freq_base` the default base is used; a scaling factor of 1 is no scaling.
+        let path = tiny_gguf(dir.path(), "defaults.gguf", false, |m| {
+            m.retain(|(k, _)| k != "gemma3.rope.freq_base");
+            m.push((
+                "gemma3.rope.scaling.factor".into(),
+                gguf_file::Value::F32(1.0),
+            ));
+        });
+        load(&path).unwrap();
+    }
+
+    #[test]
+    fn zero_layers_or_a_zero_sliding_window_are_model_file_errors() {
+        use gguf_file::Value;
+        let dir = tempfile::tempdir().unwrap();
+        for (key, needle) in [
+            ("gemma3.block_count", "block_count"),
+            ("gemma3.attention.sliding_window", "sliding_window"),
+        ] {
+            let path = tiny_gguf(dir.path(), "zero.gguf", false, |m| {
+                set(m, key, Value::U32(0))
+            });
+            let err = load(&path).unwrap_err();
+            assert!(matches!(err, Error::ModelFile { .. }), "{key}: {err:?}");
+            assert!(err.to_string().contains(needle), "{key}: {err}");
+        }
+    }
+
+    #[test]
+    fn rotary_scaling_as_on_gemma3_4b_to_27b_is_unsupported() {
+        use gguf_file::Value;
+        let dir = tempfile::tempdir().unwrap();
+        let path = tiny_gguf(dir.path(), "scaled.gguf", false, |m| {
+            m.push(("gemma3.rope.scaling.factor".into(), Value::F32(8.0)));
+        });
+        let err = load(&path).unwrap_err();
+        assert!(matches!(err, Error::Unsupported { .. }), "{err:?}");
+        let text = err.to_string();
+        assert!(
+            text.contains("270M and 1B") && text.contains("27B"),
+            "{text}"
+        );
+        let path = tiny_gguf(dir.path(), "scaled.gguf", false, |m| {
+            m.push((
+                "gemma3.rope.scaling.factor".into(),
+                Value::String("8".into()),
+            ));
+        });
+        let err = load(&path).unwrap_err();
+        assert!(matches!(err, Error::ModelFile { .. }), "{err:?}");
+    }
+
+    #[test]
+    fn an_unreadable_output_weight_or_rope_base_is_an_error_not_a_fallback() {
+        let dir = tempfile::tempdir().unwrap();
+        // `output.weight` is listed but its data is cut short: no silent tie to the embeddings.
+        let path = tiny_gguf(dir.path(), "truncated.gguf", true, |_| {});
+        let content = gguf_file::Content::read(&mut std::fs::File::open(&path).unwrap()).unwrap();
+        let offset = |name: &str| content.tensor_infos[name].offset;
+        let output = offset("output.weight");
+        assert!(
+            content
+                .tensor_infos
+                .keys()
+                .all(|name| offset(name) <= output),
+            "output.weight's data comes last"
+        );
+        let file = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+        file.set_len(content.tensor_data_offset + output + 4)
+            .unwrap();
+        drop(file);
+        let err = load(&path).unwrap_err();
+        assert!(matches!(err, Error::ModelFile { .. }), "{err:?}");
+        // A `rope.freq_base` of the wrong type: no silent default.
+        let path = tiny_gguf(dir.path(), "base.gguf", false, |m| {
+            set(
+                m,
+                "gemma3.rope.freq_base",
+                gguf_file::Value::String("1e6".into()),
+            );
+        });
+        let err = load(&path).unwrap_err();
+        assert!(matches!(err, Error::ModelFile { .. }), "{err:?}");
+        assert!(err.to_string().contains("rope.freq_base"), "{err}");
     }
 
     #[test]

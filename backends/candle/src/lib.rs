@@ -9,7 +9,8 @@
 //! loop (`LocalVlm`). The module is chosen from the GGUF's `general.architecture`:
 //! [`SUPPORTED_ARCHITECTURES`] (the llama family, e.g. SmolLM2, and Qwen3 through candle-transformers'
 //! quantized modules; Gemma 3 through this crate's own, because candle-transformers 0.11.1's gates the
-//! feed-forward with SiLU instead of GELU and cannot continue a cache with a batch). The model's tokenizer
+//! feed-forward with SiLU instead of GELU and cannot continue a cache with a batch; it loads Gemma 3 270M and
+//! 1B, and refuses the rotary-scaled 4B, 12B and 27B as unsupported). The model's tokenizer
 //! is its `encode` and a batch is one forward pass, so core fast-forwards forced text. A loaded model is shared;
 //! each request is a session, and a session continues from an earlier one's evaluated sequence when that is
 //! a prefix of its prompt (the turns of one dialogue).

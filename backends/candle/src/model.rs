@@ -360,12 +360,75 @@ impl TokenModel for CandleModel {
 
     /// The model's tokenizer with special-token texts as plain text (no BOS), so `LocalVlm` fast-forwards
     /// forced text through [`TokenSession::accept_many`](ambres_core::model::TokenSession::accept_many).
-    /// `None` when the tokenizer fails on `text`.
+    /// `None` when the tokenizer fails on `text` or its tokens do not spell `text` byte for byte (a
+    /// SentencePiece normalizer that prepends `▁` turns `{"` into `▁{`, a space the constraint never forced):
+    /// the text is then generated token by token.
     fn encode(&self, text: &str) -> Option<Vec<u32>> {
-        self.inner
-            .plain_tokenizer
-            .encode(text, false)
-            .ok()
-            .map(|e| e.get_ids().to_vec())
+        encode_exactly(&self.inner.plain_tokenizer, &self.inner.vocabulary, text)
+    }
+}
+
+/// `tokenizer`'s ids for `text` when their bytes in `vocabulary` are exactly `text`, else `None`.
+fn encode_exactly(tokenizer: &Tokenizer, vocabulary: &Vocabulary, text: &str) -> Option<Vec<u32>> {
+    let ids = tokenizer.encode(text, false).ok()?.get_ids().to_vec();
+    let mut spelled = Vec::with_capacity(text.len());
+    for &id in &ids {
+        spelled.extend_from_slice(vocabulary.token_bytes(id)?);
+    }
+    (spelled == text.as_bytes()).then_some(ids)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A SentencePiece-style BPE tokenizer whose normalizer prepends `▁` (as Llama 2's does).
+    fn prepending_tokenizer(prepend: bool) -> Vec<u8> {
+        let mut normalizers = vec![serde_json::json!({
+            "type": "Replace", "pattern": {"String": " "}, "content": "\u{2581}"
+        })];
+        if prepend {
+            normalizers.insert(
+                0,
+                serde_json::json!({"type": "Prepend", "prepend": "\u{2581}"}),
+            );
+        }
+        serde_json::to_vec(&serde_json::json!({
+            "version": "1.0",
+            "added_tokens": [
+                {"id": 0, "content": "</s>", "single_word": false, "lstrip": false, "rstrip": false,
+                 "normalized": false, "special": true}
+            ],
+            "normalizer": {"type": "Sequence", "normalizers": normalizers},
+            "pre_tokenizer": null,
+            "post_processor": null,
+            "decoder": {"type": "Sequence", "decoders": [
+                {"type": "Replace", "pattern": {"String": "\u{2581}"}, "content": " "}
+            ]},
+            "model": {
+                "type": "BPE", "dropout": null, "unk_token": null, "continuing_subword_prefix": null,
+                "end_of_word_suffix": null, "fuse_unk": false, "byte_fallback": false,
+                "vocab": {"</s>": 0, "\u{2581}": 1, "{": 2, "\"": 3, "\u{2581}{": 4, "a": 5},
+                "merges": ["\u{2581} {"]
+            }
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn encode_refuses_tokens_that_do_not_spell_the_text() {
+        for prepend in [false, true] {
+            let json = prepending_tokenizer(prepend);
+            let tokenizer = Tokenizer::from_bytes(&json).unwrap();
+            let vocabulary = Vocabulary::from_tokenizer_json(&json).unwrap();
+            let ids = tokenizer.encode("{\"", false).unwrap().get_ids().to_vec();
+            let encoded = encode_exactly(&tokenizer, &vocabulary, "{\"");
+            if prepend {
+                assert_eq!(ids, [4, 3], "the tokenizer inserts `▁`");
+                assert_eq!(encoded, None, "the tokens spell a space before the brace");
+            } else {
+                assert_eq!(encoded, Some(vec![2, 3]));
+            }
+        }
     }
 }

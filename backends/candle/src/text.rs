@@ -30,7 +30,7 @@ impl TextWeights {
     ///
     /// # Errors
     /// [`Error::Unsupported`] for an architecture outside [`SUPPORTED_ARCHITECTURES`] (the message names
-    /// them); [`Error::ModelFile`] when tensors or metadata keys are missing or corrupt.
+    /// them) or a Gemma 3 file with rotary scaling (4B, 12B, 27B); [`Error::ModelFile`] when tensors or metadata keys are missing or corrupt.
     pub(crate) fn load<R: std::io::Read + std::io::Seek>(
         file: GgufFile<R>,
         max_positions: usize,
@@ -49,6 +49,7 @@ impl TextWeights {
             "qwen3" => quantized_qwen3::ModelWeights::from_gguf(content, reader, device)
                 .map(TextWeights::Qwen3),
             "gemma3" => {
+                crate::gemma3::refuse_unsupported(&content, &path)?;
                 Gemma3::from_gguf(&content, reader, max_positions, device).map(TextWeights::Gemma3)
             }
             other => {

@@ -464,8 +464,8 @@ impl LlavaConfig {
     }
 }
 
-/// The safetensors files of a folder: the shards listed by `model.safetensors.index.json`, else
-/// `model.safetensors`.
+/// The safetensors files of a folder (never empty): the shards listed by `model.safetensors.index.json`,
+/// else `model.safetensors`. An index that lists no shards is an [`Error::ModelFile`].
 pub(crate) fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, Error> {
     let index_path = dir.join("model.safetensors.index.json");
     if let Some(index) = read_json(dir, "model.safetensors.index.json")? {
@@ -485,6 +485,12 @@ pub(crate) fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, Error> {
                 files.push(path);
             }
         }
+        if files.is_empty() {
+            return Err(Error::model_file(
+                &index_path,
+                "`weight_map` lists no shards (an empty object)",
+            ));
+        }
         for path in &files {
             if !path.is_file() {
                 return Err(Error::model_file(
@@ -503,4 +509,22 @@ pub(crate) fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, Error> {
         ));
     }
     Ok(vec![single])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_index_that_lists_no_shards_is_a_model_file_error() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(
+            dir.path().join("model.safetensors.index.json"),
+            r#"{"weight_map": {}}"#,
+        )
+        .unwrap();
+        let err = weight_files(dir.path()).unwrap_err();
+        assert!(matches!(err, Error::ModelFile { .. }), "{err:?}");
+        assert!(err.to_string().contains("lists no shards"), "{err}");
+    }
 }

@@ -3,6 +3,10 @@
 //!
 //! The resampling is PIL's (`crate::imageops`), what `transformers` calls, so the pixel values are
 //! bit-identical to the reference's; the tests check them against values PIL computed.
+//!
+//! A shortest-edge resize keeps the aspect ratio, so a very elongated image would need a huge intermediate
+//! image (a 1×60,000 image at `shortest_edge: 336` is 336×20,160,000): a resize to more than
+//! [`MAX_RESIZED_PIXELS`] pixels is refused with [`Error::Image`].
 
 use std::path::Path;
 
@@ -13,6 +17,9 @@ use serde_json::Value;
 use super::config::{Keys, read_json};
 use crate::imageops::{Filter, resample};
 
+/// The most pixels a resize may produce (4096×4096; at `shortest_edge: 336` an aspect ratio up to about
+/// 148:1). Larger resizes are an [`Error::Image`].
+pub(crate) const MAX_RESIZED_PIXELS: u64 = 1 << 24;
 /// OpenAI CLIP's mean and std (`CLIPImageProcessor`'s defaults), written as published.
 #[allow(clippy::excessive_precision)]
 const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
@@ -198,7 +205,18 @@ impl Preprocess {
                     Resize::Exact { height, width } => (height, width),
                     Resize::ShortestEdge(short) => {
                         let (s, l) = (w.min(h), w.max(h));
-                        let long = (f64::from(short) * f64::from(l) / f64::from(s)) as u32;
+                        let long = (f64::from(short) * f64::from(l) / f64::from(s)).floor();
+                        if long * f64::from(short) > MAX_RESIZED_PIXELS as f64 {
+                            return Err(Error::image(
+                                format!(
+                                    "a {w}x{h} image resized to a shortest edge of {short} would be \
+                                     {long} pixels long, more than {MAX_RESIZED_PIXELS} pixels in all \
+                                     (aspect ratio too extreme)"
+                                ),
+                                None,
+                            ));
+                        }
+                        let long = long as u32;
                         if w <= h { (long, short) } else { (short, long) }
                     }
                 };
@@ -273,6 +291,30 @@ mod tests {
         assert!(
             v[32..].iter().all(|&b| (b - 0.5).abs() < 1e-6),
             "blue: (1 - 0.5) / 1"
+        );
+    }
+
+    #[test]
+    fn an_elongated_image_beyond_the_pixel_budget_is_an_image_error() {
+        let dir = tempfile::tempdir().unwrap();
+        write(
+            dir.path(),
+            r#"{"size": {"shortest_edge": 336}, "crop_size": 336}"#,
+        );
+        let p = Preprocess::read(dir.path(), 336).unwrap();
+        // 1x200 at shortest edge 336: 336 x 67,200 = 22.6 million pixels, over the budget.
+        let err = p.pixels(&RgbImage::new(1, 200)).unwrap_err();
+        assert!(matches!(err, Error::Image { .. }), "{err:?}");
+        assert!(err.to_string().contains("aspect ratio"), "{err}");
+        // 200x1 the other way round, and 1x60,000 (which needed a 336 x 20,160,000 image).
+        for (w, h) in [(200, 1), (1, 60_000)] {
+            let err = p.pixels(&RgbImage::new(w, h)).unwrap_err();
+            assert!(matches!(err, Error::Image { .. }), "{w}x{h}: {err:?}");
+        }
+        // 1x10 is within it: 336 x 3,360 pixels.
+        assert_eq!(
+            p.pixels(&RgbImage::new(1, 10)).unwrap().len(),
+            3 * 336 * 336
         );
     }
 
