@@ -1,15 +1,25 @@
 //! The DFA a token index walks, complete or determinized on demand.
 //!
 //! A *complete* automaton is a minimal [`ByteDfa`] copied in (every transition known): the eager index of a
-//! vocabulary without a token for every byte, and regexes with look-around assertions. A *lazy* one keeps
-//! the Thompson NFA and builds each DFA state (a set of NFA states) and each transition the first time a
-//! walk asks for it (subset construction on demand), so the first mask costs the NFA and a few states,
-//! never the whole DFA. NFA states that cannot reach a match are dropped from every set, so a lazy DFA
+//! vocabulary without a token for every byte, and regexes with look-around assertions. A *lazy* one builds
+//! each state and each transition the first time a walk asks for it, from one of two sources:
+//!
+//! - **derivatives** (the default, [`Determinize::Derivatives`]): each state is a hash-consed regex term
+//!   ([`super::deriv`]) and a transition is the term's derivative by the byte. Building the start state
+//!   costs parsing the regex into terms (linear in its text, with repetition kept symbolic), never an NFA;
+//! - **the Thompson NFA** ([`Determinize::Nfa`]): each state is a set of NFA states (subset construction on
+//!   demand), so the first mask costs the NFA and a few states, never the whole DFA.
+//!
+//! For the NFA source:  NFA states that cannot reach a match are dropped from every set, so a lazy DFA
 //! state is live exactly when its set is not empty: the same "can still end in a match" as the trimmed
 //! complete DFA. Its distances to a match are exact too (the fewest bytes from any member of the set);
 //! only minimality is given up (equivalent states are not merged: masks are deduplicated anyway).
 //!
-//! Bounds: a lazy automaton holds at most `max_dfa_states` states and `max_dfa_bytes` of table and sets;
+//! A derivative state is live exactly when its term is not the empty language, and its distance is the
+//! term's (exact, computed from its parts).
+//!
+//! Bounds: a lazy automaton holds at most `max_dfa_states` states and `max_dfa_bytes` of table and sets
+//! (for derivatives: the terms built after the start, which `max_nfa_bytes` bounds);
 //! a transition past them is [`DEAD`] with the limit recorded ([`Automaton::take_failure`]), so that the
 //! caller reports [`Error::LimitExceeded`] instead of using a partial result.
 
@@ -18,11 +28,25 @@ use std::sync::Arc;
 
 use regex_automata::nfa::thompson::{NFA, State};
 
+use super::deriv::{NOTHING, TermId, Terms};
 use super::dfa::{ByteDfa, DEAD, DfaLimits};
 use crate::error::{Error, Result};
 
 /// A transition not determinized yet (lazy automata only).
 const UNKNOWN: u32 = u32::MAX - 1;
+
+/// How an automaton is built.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Determinize {
+    /// Lazily, from regex terms and their derivatives (a regex with look-around gets the complete DFA).
+    Derivatives,
+    /// Lazily, by subset construction over the Thompson NFA (look-around: the complete DFA). The
+    /// reference the derivative automaton is tested against.
+    #[cfg_attr(not(test), allow(dead_code))]
+    Nfa,
+    /// The whole minimal DFA up front.
+    Complete,
+}
 
 /// A byte DFA over byte classes, with the fewest bytes to a match per state.
 #[derive(Debug)]
@@ -39,8 +63,24 @@ pub(crate) struct Automaton {
     /// At least the largest distance of any state (exact for a complete automaton).
     max_distance: u32,
     lazy: Option<Lazy>,
+    derived: Option<Derived>,
     /// The limit the last determinization step hit, if any.
     failed: Option<Error>,
+}
+
+/// What a derivative automaton needs to build its next states.
+#[derive(Debug)]
+struct Derived {
+    terms: Terms,
+    /// Each state's term.
+    states: Vec<TermId>,
+    ids: HashMap<TermId, u32>,
+    /// One byte of each class.
+    representatives: Vec<u8>,
+    /// Bytes of the terms when the automaton was built (bounded by `max_nfa_bytes`); the terms built
+    /// after count towards `max_dfa_bytes`.
+    base_bytes: usize,
+    limits: DfaLimits,
 }
 
 /// What a lazy automaton needs to build its next states.
@@ -85,8 +125,53 @@ impl Automaton {
             start,
             max_distance,
             lazy: None,
+            derived: None,
             failed: None,
         }
+    }
+
+    /// A lazy automaton over the derivatives of `root`: only the start state is built. Cost: one pass
+    /// over the terms (the byte classes).
+    ///
+    /// Errors: [`Error::LimitExceeded`] when not even the start state fits the limits.
+    fn derived(terms: Terms, root: TermId, limits: DfaLimits) -> Result<Automaton> {
+        let (classes, class_count) = terms.byte_classes(root);
+        let mut representatives: Vec<u8> = Vec::with_capacity(class_count);
+        for byte in 0..=255u8 {
+            if classes[byte as usize] as usize == representatives.len() {
+                representatives.push(byte);
+            }
+        }
+        let mut automaton = Automaton {
+            classes,
+            class_count,
+            table: Vec::new(),
+            accepting: Vec::new(),
+            distance: Vec::new(),
+            loops: Vec::new(),
+            start: DEAD,
+            max_distance: terms.reach(root),
+            lazy: None,
+            derived: Some(Derived {
+                base_bytes: terms.memory_bytes(),
+                terms,
+                states: Vec::new(),
+                ids: HashMap::new(),
+                representatives,
+                limits,
+            }),
+            failed: None,
+        };
+        automaton.start = match automaton.intern_term(root) {
+            Some(start) => start,
+            None => {
+                return Err(automaton
+                    .failed
+                    .take()
+                    .expect("a failed intern records why"));
+            }
+        };
+        Ok(automaton)
     }
 
     /// Whether `nfa` can be determinized lazily here: no look-around assertions (anchors, word
@@ -124,6 +209,7 @@ impl Automaton {
             loops: Vec::new(),
             start: DEAD,
             max_distance: 0,
+            derived: None,
             lazy: Some(Lazy {
                 nfa,
                 nfa_distance,
@@ -165,7 +251,12 @@ impl Automaton {
 
     /// Whether states are still determinized on demand.
     pub fn is_lazy(&self) -> bool {
-        self.lazy.is_some()
+        self.lazy.is_some() || self.derived.is_some()
+    }
+
+    /// Whether states are regex terms, transitions their derivatives.
+    pub fn is_derived(&self) -> bool {
+        self.derived.is_some()
     }
 
     /// The start state, or [`DEAD`] when the language is empty.
@@ -180,9 +271,11 @@ impl Automaton {
 
     /// Most states this automaton may hold (its length, for a complete one).
     pub fn max_len(&self) -> usize {
-        self.lazy
-            .as_ref()
-            .map_or(self.len(), |lazy| lazy.limits.dfa_states)
+        match (&self.lazy, &self.derived) {
+            (Some(lazy), _) => lazy.limits.dfa_states,
+            (_, Some(derived)) => derived.limits.dfa_states,
+            _ => self.len(),
+        }
     }
 
     /// Number of byte classes.
@@ -251,17 +344,30 @@ impl Automaton {
         self.failed.take()
     }
 
-    /// Bytes held: the transition table, per-state data, and a lazy automaton's sets and NFA.
+    /// Bytes held: the transition table, per-state data, and a lazy automaton's sets and NFA, or terms.
     pub fn memory_bytes(&self) -> usize {
         let lazy = self.lazy.as_ref().map_or(0, |lazy| {
             lazy.set_bytes + lazy.nfa.memory_usage() + lazy.nfa_distance.len() * 8
         });
-        self.table.len() * 4 + self.len() * (1 + 4 + 1) + 256 + lazy
+        let derived = self.derived.as_ref().map_or(0, Derived::memory_bytes);
+        self.table.len() * 4 + self.len() * (1 + 4 + 1) + 256 + lazy + derived
     }
 
     /// Builds the transition of `state` on `class` (lazy automata; a complete one has no unknown entry).
     #[cold]
     fn determinize(&mut self, state: u32, class: usize) -> u32 {
+        if let Some(derived) = self.derived.as_mut() {
+            let byte = derived.representatives[class];
+            let term = derived.states[state as usize];
+            let next = derived.terms.derive(term, byte);
+            return match self.intern_term(next) {
+                Some(next) => {
+                    self.table[state as usize * self.class_count + class] = next;
+                    next
+                }
+                None => DEAD,
+            };
+        }
         let Some(lazy) = self.lazy.as_mut() else {
             return DEAD;
         };
@@ -288,6 +394,40 @@ impl Automaton {
         }
     }
 
+    /// The state of `term` (built now if new; [`DEAD`] for the empty language), or `None` when a limit
+    /// is hit (recorded in `failed`).
+    fn intern_term(&mut self, term: TermId) -> Option<u32> {
+        let derived = self
+            .derived
+            .as_mut()
+            .expect("intern_term is derivative-only");
+        if term == NOTHING {
+            return Some(DEAD);
+        }
+        if let Some(&id) = derived.ids.get(&term) {
+            return Some(id);
+        }
+        let id = derived.states.len();
+        if id >= derived.limits.dfa_states {
+            self.failed = Some(states_limit(id));
+            return None;
+        }
+        let grown = derived.memory_bytes() - derived.base_bytes + STATE_BYTES;
+        let table_bytes = (id + 1) * self.class_count * 4;
+        if grown + table_bytes > derived.limits.dfa_bytes {
+            self.failed = Some(bytes_limit(derived.limits.dfa_bytes, id));
+            return None;
+        }
+        derived.ids.insert(term, id as u32);
+        derived.states.push(term);
+        self.table
+            .extend(std::iter::repeat_n(UNKNOWN, self.class_count));
+        self.accepting.push(derived.terms.nullable(term));
+        self.distance.push(derived.terms.distance(term));
+        self.loops.push(0);
+        Some(id as u32)
+    }
+
     /// The state of the set in the scratch `members` (built now if new; [`DEAD`] when it is empty), or
     /// `None` when a limit is hit (recorded in `failed`).
     fn intern(&mut self) -> Option<u32> {
@@ -303,24 +443,11 @@ impl Automaton {
         let set_bytes = lazy.set_bytes + lazy.members.len() * 8 + 64;
         let table_bytes = (id + 1) * self.class_count * 4;
         if id >= lazy.limits.dfa_states {
-            self.failed = Some(Error::LimitExceeded {
-                limit: "max_dfa_states",
-                detail: format!(
-                    "the lazily built DFA reached {id} states, the limit; raise `max_dfa_states` or \
-                     simplify the constraint"
-                ),
-            });
+            self.failed = Some(states_limit(id));
             return None;
         }
         if set_bytes + table_bytes > lazy.limits.dfa_bytes {
-            self.failed = Some(Error::LimitExceeded {
-                limit: "max_dfa_bytes",
-                detail: format!(
-                    "the lazily built DFA needs more than {} bytes ({id} states); raise \
-                     `max_dfa_bytes` or simplify the constraint",
-                    lazy.limits.dfa_bytes
-                ),
-            });
+            self.failed = Some(bytes_limit(lazy.limits.dfa_bytes, id));
             return None;
         }
         let set: Arc<[u32]> = Arc::from(lazy.members.as_slice());
@@ -421,6 +548,35 @@ impl Automaton {
             std::mem::swap(current, next);
         }
         current.iter().all(|&s| s == home)
+    }
+}
+
+/// Bytes a derivative state holds besides its table row: its term id and its map entry.
+const STATE_BYTES: usize = 16;
+
+impl Derived {
+    fn memory_bytes(&self) -> usize {
+        self.terms.memory_bytes() + self.states.len() * STATE_BYTES
+    }
+}
+
+fn states_limit(states: usize) -> Error {
+    Error::LimitExceeded {
+        limit: "max_dfa_states",
+        detail: format!(
+            "the lazily built DFA reached {states} states, the limit; raise `max_dfa_states` or simplify \
+             the constraint"
+        ),
+    }
+}
+
+fn bytes_limit(limit: usize, states: usize) -> Error {
+    Error::LimitExceeded {
+        limit: "max_dfa_bytes",
+        detail: format!(
+            "the lazily built DFA needs more than {limit} bytes ({states} states); raise `max_dfa_bytes` \
+             or simplify the constraint"
+        ),
     }
 }
 
@@ -558,11 +714,16 @@ fn nfa_distances(nfa: &NFA) -> Vec<u32> {
     distance
 }
 
-/// Compiles `pattern` into the DFA the index walks: lazy when `lazy` is asked and the regex has no
-/// look-around, else the trimmed minimal DFA.
-pub(crate) fn build(pattern: &str, limits: DfaLimits, lazy: bool) -> Result<Automaton> {
+/// Compiles `pattern` into the DFA the index walks: lazy as `how` asks when the regex has no look-around,
+/// else the trimmed minimal DFA.
+pub(crate) fn build(pattern: &str, limits: DfaLimits, how: Determinize) -> Result<Automaton> {
+    if how == Determinize::Derivatives
+        && let Some((terms, root)) = Terms::parse(pattern, limits.nfa_bytes)?
+    {
+        return Automaton::derived(terms, root, limits);
+    }
     let nfa = ByteDfa::nfa(pattern, limits)?;
-    if lazy && Automaton::supports_lazy(&nfa) {
+    if how != Determinize::Complete && Automaton::supports_lazy(&nfa) {
         return Automaton::lazy(nfa, limits);
     }
     Ok(Automaton::complete(ByteDfa::from_nfa(&nfa, limits)?))
@@ -581,10 +742,12 @@ mod tests {
         }
     }
 
-    fn both(pattern: &str) -> [Automaton; 2] {
+    /// Derivative, lazy NFA and complete automata of `pattern`.
+    fn all(pattern: &str) -> [Automaton; 3] {
         [
-            build(pattern, limits(), true).unwrap(),
-            build(pattern, limits(), false).unwrap(),
+            build(pattern, limits(), Determinize::Derivatives).unwrap(),
+            build(pattern, limits(), Determinize::Nfa).unwrap(),
+            build(pattern, limits(), Determinize::Complete).unwrap(),
         ]
     }
 
@@ -597,47 +760,82 @@ mod tests {
     #[test]
     fn lazy_and_complete_agree_on_membership_and_distance() {
         let pattern = r#"\{"k":(?:"[a-c]{0,3}"|[0-9]+)(?:,"z":(?:true|false))?\}"#;
-        let [mut lazy, mut complete] = both(pattern);
-        assert!(lazy.is_lazy() && !complete.is_lazy());
-        assert_eq!(lazy.len(), 1, "only the start state is built");
-        let texts: [&[u8]; 8] = [
-            br#"{"k":"ab"}"#,
-            br#"{"k":12,"z":true}"#,
-            br#"{"k":"abcd"}"#,
-            br#"{"k":"#,
-            br#"{"k":"a","z":"#,
-            b"",
-            br#"{"k":1}x"#,
-            br#"{"q":1}"#,
+        let [derived, nfa, complete] = all(pattern);
+        assert!(derived.is_derived() && nfa.is_lazy() && !nfa.is_derived() && !complete.is_lazy());
+        for mut lazy in [derived, nfa] {
+            let mut complete = build(pattern, limits(), Determinize::Complete).unwrap();
+            assert_eq!(lazy.len(), 1, "only the start state is built");
+            let texts: [&[u8]; 8] = [
+                br#"{"k":"ab"}"#,
+                br#"{"k":12,"z":true}"#,
+                br#"{"k":"abcd"}"#,
+                br#"{"k":"#,
+                br#"{"k":"a","z":"#,
+                b"",
+                br#"{"k":1}x"#,
+                br#"{"q":1}"#,
+            ];
+            for text in texts {
+                assert_eq!(accepts(&mut lazy, text), accepts(&mut complete, text));
+                for cut in 0..=text.len() {
+                    let (a, b) = (lazy.start(), complete.start());
+                    let (a, b) = (lazy.walk(a, &text[..cut]), complete.walk(b, &text[..cut]));
+                    assert_eq!(a == DEAD, b == DEAD, "{:?}", &text[..cut]);
+                    assert_eq!(lazy.distance(a), complete.distance(b));
+                }
+            }
+            assert!(lazy.max_distance() >= complete.max_distance());
+            assert!(lazy.take_failure().is_none());
+        }
+    }
+
+    #[test]
+    fn literal_alternations_become_tries_with_the_same_language() {
+        let words = [
+            "", "a", "ab", "abc", "abd", "b", "ba", "é", "éa", "\\\\x", "x\\-y",
+        ];
+        let pattern = words.join("|");
+        let [mut derived, _, mut complete] = all(&pattern);
+        let texts = [
+            "", "a", "ab", "abc", "abd", "abe", "b", "ba", "bb", "é", "éa", "\\x", "x-y", "x", "c",
         ];
         for text in texts {
-            assert_eq!(accepts(&mut lazy, text), accepts(&mut complete, text));
+            assert_eq!(
+                accepts(&mut derived, text.as_bytes()),
+                accepts(&mut complete, text.as_bytes()),
+                "{text}"
+            );
             for cut in 0..=text.len() {
-                let (a, b) = (lazy.start(), complete.start());
-                let (a, b) = (lazy.walk(a, &text[..cut]), complete.walk(b, &text[..cut]));
-                assert_eq!(a == DEAD, b == DEAD, "{:?}", &text[..cut]);
-                assert_eq!(lazy.distance(a), complete.distance(b));
+                let a = derived.start();
+                let a = derived.walk(a, &text.as_bytes()[..cut]);
+                let b = complete.start();
+                let b = complete.walk(b, &text.as_bytes()[..cut]);
+                assert_eq!(derived.distance(a), complete.distance(b), "{text} {cut}");
             }
         }
-        assert!(lazy.max_distance() >= complete.max_distance());
-        assert!(lazy.take_failure().is_none());
+        // A large enum: its start and first bytes are cheap, not one step per alternative.
+        let many: Vec<String> = (0..20_000).map(|i| format!("\"value-{i}\"")).collect();
+        let mut dfa = build(&many.join("|"), limits(), Determinize::Derivatives).unwrap();
+        assert!(accepts(&mut dfa, b"\"value-19999\""));
+        assert!(!accepts(&mut dfa, b"\"value-20000\""));
+        assert!(!accepts(&mut dfa, b"\"value-\""));
     }
 
     #[test]
     fn states_that_cannot_finish_are_dead_in_both() {
         // After `x`, and after `xz`, nothing can match: both are dead, not live states with no way on.
-        for mut dfa in both("y|x[a&&b]|xz[a&&b]") {
+        for mut dfa in all("y|x[a&&b]|xz[a&&b]") {
             let start = dfa.start();
             assert_eq!(dfa.next(start, b'x'), DEAD);
             assert!(accepts(&mut dfa, b"y"));
         }
-        let lazy = build("[a&&b]", limits(), true).unwrap();
+        let lazy = build("[a&&b]", limits(), Determinize::Derivatives).unwrap();
         assert_eq!(lazy.start(), DEAD);
     }
 
     #[test]
     fn look_around_falls_back_to_the_complete_dfa() {
-        let dfa = build(r"a(?-u:\b)", limits(), true).unwrap();
+        let dfa = build(r"a(?-u:\b)", limits(), Determinize::Derivatives).unwrap();
         assert!(!dfa.is_lazy());
     }
 
@@ -645,47 +843,49 @@ mod tests {
     fn lazy_limits_are_typed_and_leave_the_automaton_usable() {
         let mut small = limits();
         small.dfa_states = 3;
-        let mut dfa = build("[0-9]{10}", small, true).unwrap();
-        let start = dfa.start();
-        let one = dfa.next(start, b'1');
-        let two = dfa.next(one, b'2');
-        assert!(one != DEAD && two != DEAD && dfa.take_failure().is_none());
-        assert_eq!(dfa.next(two, b'3'), DEAD);
-        assert!(matches!(
-            dfa.take_failure(),
-            Some(Error::LimitExceeded {
-                limit: "max_dfa_states",
-                ..
-            })
-        ));
-        // Known transitions still work, and the failed one is not cached as dead.
-        assert_eq!(dfa.next(start, b'1'), one);
-        assert_eq!(dfa.next(two, b'3'), DEAD);
-        assert!(dfa.take_failure().is_some());
-        let mut small = limits();
-        small.dfa_bytes = 400;
-        let mut dfa = build("[0-9]{10}", small, true).unwrap();
-        let mut state = dfa.start();
-        let mut steps = 0;
-        while state != DEAD && steps < 10 {
-            state = dfa.next(state, b'1');
-            steps += 1;
+        for how in [Determinize::Derivatives, Determinize::Nfa] {
+            let mut dfa = build("[0-9]{10}", small, how).unwrap();
+            let start = dfa.start();
+            let one = dfa.next(start, b'1');
+            let two = dfa.next(one, b'2');
+            assert!(one != DEAD && two != DEAD && dfa.take_failure().is_none());
+            assert_eq!(dfa.next(two, b'3'), DEAD);
+            assert!(matches!(
+                dfa.take_failure(),
+                Some(Error::LimitExceeded {
+                    limit: "max_dfa_states",
+                    ..
+                })
+            ));
+            // Known transitions still work, and the failed one is not cached as dead.
+            assert_eq!(dfa.next(start, b'1'), one);
+            assert_eq!(dfa.next(two, b'3'), DEAD);
+            assert!(dfa.take_failure().is_some());
+            let mut small = limits();
+            small.dfa_bytes = 400;
+            let mut dfa = build("[0-9]{10}", small, how).unwrap();
+            let mut state = dfa.start();
+            let mut steps = 0;
+            while state != DEAD && steps < 10 {
+                state = dfa.next(state, b'1');
+                steps += 1;
+            }
+            assert!(state == DEAD && steps < 10);
+            assert!(matches!(
+                dfa.take_failure(),
+                Some(Error::LimitExceeded {
+                    limit: "max_dfa_bytes",
+                    ..
+                })
+            ));
+            assert!(dfa.memory_bytes() > 0);
         }
-        assert!(state == DEAD && steps < 10);
-        assert!(matches!(
-            dfa.take_failure(),
-            Some(Error::LimitExceeded {
-                limit: "max_dfa_bytes",
-                ..
-            })
-        ));
-        assert!(dfa.memory_bytes() > 0);
     }
 
     #[test]
     fn string_body_loops_are_recognised() {
         let body = r#""(?:[^"\\\x00-\x1F]|\\["\\/bfnrt])*""#;
-        for mut dfa in both(body) {
+        for mut dfa in all(body) {
             let start = dfa.start();
             let inside = dfa.next(start, b'"');
             assert!(dfa.is_string_loop(inside));
@@ -698,7 +898,7 @@ mod tests {
             r#""[^"\\\x00-\x1Fé]*""#,
             r#""[^"\\\x00-\x1F\x{10000}-\x{10FFFF}]*""#,
         ] {
-            for mut dfa in both(pattern) {
+            for mut dfa in all(pattern) {
                 let start = dfa.start();
                 let inside = dfa.next(start, b'"');
                 assert!(!dfa.is_string_loop(inside));
@@ -708,14 +908,16 @@ mod tests {
 
     #[test]
     fn utf8_classes_walk_bytes_lazily() {
-        let mut dfa = build("[^\"]*", limits(), true).unwrap();
-        assert!(dfa.is_lazy());
-        assert!(accepts(&mut dfa, "héllo ☃ 😀".as_bytes()));
-        assert!(!accepts(&mut dfa, &[0x80]));
-        let start = dfa.start();
-        let partial = dfa.walk(start, &[0xE2, 0x98]);
-        assert_ne!(partial, DEAD);
-        assert!(!dfa.is_accepting(partial));
-        assert_eq!(dfa.distance(partial), 1);
+        for how in [Determinize::Derivatives, Determinize::Nfa] {
+            let mut dfa = build("[^\"]*", limits(), how).unwrap();
+            assert!(dfa.is_lazy());
+            assert!(accepts(&mut dfa, "héllo ☃ 😀".as_bytes()));
+            assert!(!accepts(&mut dfa, &[0x80]));
+            let start = dfa.start();
+            let partial = dfa.walk(start, &[0xE2, 0x98]);
+            assert_ne!(partial, DEAD);
+            assert!(!dfa.is_accepting(partial));
+            assert_eq!(dfa.distance(partial), 1);
+        }
     }
 }

@@ -19,7 +19,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::automaton::{self, Automaton};
+use super::automaton::{self, Automaton, Determinize};
 use super::dfa::DEAD;
 use super::mask::TokenMask;
 use super::states::StateTable;
@@ -48,13 +48,17 @@ pub struct IndexStats {
     pub build_ms: f64,
     /// Of `build_ms`: the constraint to its regex, in milliseconds.
     pub regex_ms: f64,
-    /// Of `build_ms`: the regex to the DFA the index walks (its NFA, and for a complete DFA the whole
+    /// Of `build_ms`: the regex to the DFA the index walks (its regex terms and start state for a
+    /// derivative DFA; its NFA for an NFA-based lazy one; for a complete DFA the NFA and the whole
     /// determinization and minimization), in milliseconds.
     pub automaton_ms: f64,
     /// Whether masks are computed on first visit (false: all computed at build time).
     pub lazy: bool,
     /// Whether DFA states are determinized on first visit (false: the whole minimal DFA was built first).
     pub lazy_dfa: bool,
+    /// Whether the lazy DFA's states are regex terms and its transitions their derivatives (false for
+    /// a complete DFA, and for a lazy one by subset construction over the Thompson NFA).
+    pub derivative_dfa: bool,
 }
 
 /// A state's allowed tokens.
@@ -133,22 +137,26 @@ impl TokenIndex {
     ) -> Result<Self> {
         // Lazy masks need every live state to be finishable by tokens (every byte a token); then the DFA
         // can be lazy too. Otherwise the eager index needs every state up front.
-        let lazy = vocabulary.tries().every_byte;
-        Self::build_with(constraint, vocabulary, options, lazy)
+        Self::build_with(constraint, vocabulary, options, Determinize::Derivatives)
     }
 
-    /// [`TokenIndex::build`] with the DFA lazy (where the vocabulary and regex allow it) or complete.
+    /// [`TokenIndex::build`] with the DFA built as `how` says where the vocabulary allows a lazy one
+    /// (else complete).
     pub(crate) fn build_with(
         constraint: &Constraint,
         vocabulary: &Arc<Vocabulary>,
         options: &CompileOptions,
-        lazy_dfa: bool,
+        how: Determinize,
     ) -> Result<Self> {
         let started = Instant::now();
         let regex = constraint_to_regex(constraint, options)?;
         let regex_ms = started.elapsed().as_secs_f64() * 1000.0;
-        let lazy_dfa = lazy_dfa && vocabulary.tries().every_byte;
-        let dfa = automaton::build(&regex, options.dfa_limits(), lazy_dfa)?;
+        let how = if vocabulary.tries().every_byte {
+            how
+        } else {
+            Determinize::Complete
+        };
+        let dfa = automaton::build(&regex, options.dfa_limits(), how)?;
         let automaton_ms = started.elapsed().as_secs_f64() * 1000.0 - regex_ms;
         let mut index = Self::from_dfa(dfa, regex.len(), vocabulary, options, started)?;
         index.regex_ms = regex_ms;
@@ -432,9 +440,9 @@ impl TokenIndex {
 
     /// Sizes and build time (sizes so far, for a lazy index).
     pub fn stats(&self) -> IndexStats {
-        let (dfa_states, lazy_dfa) = {
+        let (dfa_states, lazy_dfa, derivative_dfa) = {
             let dfa = self.lock_dfa();
-            (dfa.len(), dfa.is_lazy())
+            (dfa.len(), dfa.is_lazy(), dfa.is_derived())
         };
         let structure = self.structure_bytes();
         let store = self
@@ -452,6 +460,7 @@ impl TokenIndex {
             automaton_ms: self.automaton_ms,
             lazy: self.lazy,
             lazy_dfa,
+            derivative_dfa,
         }
     }
 

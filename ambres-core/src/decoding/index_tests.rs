@@ -10,6 +10,7 @@ use regex_automata::util::primitives::StateID;
 use regex_automata::util::start;
 use regex_automata::{Anchored, MatchKind};
 
+use crate::decoding::automaton::Determinize;
 use crate::decoding::{CompileOptions, Constraint, Guide, TokenIndex, Vocabulary};
 use crate::error::Error;
 
@@ -530,6 +531,35 @@ fn regex_strategy() -> impl Strategy<Value = String> {
     })
 }
 
+/// [`regex_strategy`] with more of the syntax the derivative parser reads itself: Perl classes, `.`,
+/// ranges with escapes, counted repetition, empty branches.
+fn wider_regex_strategy() -> impl Strategy<Value = String> {
+    let leaf = prop_oneof![
+        Just("a".to_string()),
+        Just("é".to_string()),
+        Just(r#"[^"\\\x00-\x1F]"#.to_string()),
+        Just(r"\d".to_string()),
+        Just(r"\s".to_string()),
+        Just(".".to_string()),
+        Just(r"[\x{E9}-\x{FF}b\-]".to_string()),
+        Just(r"\.".to_string()),
+        Just("(?:a|)".to_string()),
+        Just("[a-c]{2,4}".to_string()),
+        Just("b{0}".to_string()),
+        Just(r#"\\["bn]"#.to_string()),
+    ];
+    leaf.prop_recursive(4, 24, 3, |inner| {
+        prop_oneof![
+            (inner.clone(), inner.clone()).prop_map(|(a, b)| format!("{a}{b}")),
+            (inner.clone(), inner.clone()).prop_map(|(a, b)| format!("(?:{a}|{b})")),
+            inner.clone().prop_map(|a| format!("(?:{a})*")),
+            inner.clone().prop_map(|a| format!("(?:{a})+")),
+            inner.clone().prop_map(|a| format!("(?:{a}){{0,2}}")),
+            inner.prop_map(|a| format!("(?:{a}){{2,}}")),
+        ]
+    })
+}
+
 fn token_strategy() -> impl Strategy<Value = Vec<u8>> {
     prop::collection::vec(
         prop_oneof![
@@ -647,19 +677,46 @@ fn byte_complete(extra: Vec<Vec<u8>>) -> Arc<Vocabulary> {
     Arc::new(Vocabulary::new(list, vec![eos]).unwrap())
 }
 
-/// The same constraint indexed over a lazily determinized DFA and over the complete minimal one; both
-/// built, or both refused.
+/// The same constraint indexed over a lazily determinized DFA (derivatives) and over the complete
+/// minimal one; both built, or both refused.
 fn lazy_and_complete(
     constraint: &Constraint,
     v: &Arc<Vocabulary>,
 ) -> Option<(Arc<TokenIndex>, Arc<TokenIndex>)> {
+    two_ways(
+        constraint,
+        v,
+        Determinize::Derivatives,
+        Determinize::Complete,
+    )
+}
+
+/// The same constraint indexed over DFAs built in the two ways; both built, or both refused.
+fn two_ways(
+    constraint: &Constraint,
+    v: &Arc<Vocabulary>,
+    first: Determinize,
+    second: Determinize,
+) -> Option<(Arc<TokenIndex>, Arc<TokenIndex>)> {
     let options = CompileOptions::default();
-    let lazy = TokenIndex::build_with(constraint, v, &options, true);
-    let complete = TokenIndex::build_with(constraint, v, &options, false);
-    assert_eq!(lazy.is_ok(), complete.is_ok(), "{constraint:?}");
-    let (lazy, complete) = (lazy.ok()?, complete.ok()?);
-    assert!(lazy.stats().lazy_dfa && !complete.stats().lazy_dfa);
-    Some((Arc::new(lazy), Arc::new(complete)))
+    let a = TokenIndex::build_with(constraint, v, &options, first);
+    let b = TokenIndex::build_with(constraint, v, &options, second);
+    assert_eq!(a.is_ok(), b.is_ok(), "{constraint:?}: {a:?} {b:?}");
+    let (a, b) = (a.ok()?, b.ok()?);
+    for (index, how) in [(&a, first), (&b, second)] {
+        let stats = index.stats();
+        assert_eq!(
+            stats.lazy_dfa,
+            how != Determinize::Complete,
+            "{constraint:?}"
+        );
+        assert_eq!(
+            stats.derivative_dfa,
+            how == Determinize::Derivatives,
+            "{constraint:?}"
+        );
+    }
+    Some((Arc::new(a), Arc::new(b)))
 }
 
 /// Walks both guides along the tokens `choices` pick, checking at every step that the masks, accepting
@@ -773,6 +830,53 @@ proptest! {
         let v = byte_complete(tokens.into_iter().map(|t| t.as_bytes().to_vec()).collect());
         if let Some((lazy, complete)) = lazy_and_complete(&Constraint::JsonSchema(schema), &v) {
             assert_same_walk(&lazy, &complete, &choices)?;
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig {
+        cases: 160,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0xde21),
+        ..ProptestConfig::default()
+    })]
+
+    /// The derivative DFA against the lazy subset construction over the Thompson NFA, on random
+    /// regexes: the same masks, accepting flags, distances, forced text and budget masks.
+    #[test]
+    fn derivative_dfa_masks_equal_the_lazy_nfa_masks_on_regexes(
+        pattern in prop_oneof![regex_strategy(), wider_regex_strategy()],
+        tokens in prop::collection::vec(token_strategy(), 0..12),
+        choices in prop::collection::vec((any::<prop::sample::Index>(), 0usize..12), 16),
+    ) {
+        let v = byte_complete(tokens);
+        let constraint = Constraint::Regex(pattern);
+        if let Some((derived, nfa)) =
+            two_ways(&constraint, &v, Determinize::Derivatives, Determinize::Nfa)
+        {
+            assert_same_walk(&derived, &nfa, &choices)?;
+        }
+    }
+
+    /// The same on random JSON Schemas.
+    #[test]
+    fn derivative_dfa_masks_equal_the_lazy_nfa_masks_on_schemas(
+        schema in schema_strategy(),
+        tokens in prop::collection::vec(
+            prop::sample::select(vec![
+                "{\"", "\":", "\",\"", "\"}", "true", "null", "12", "-1", "ab", "\\\"", "é", "[\"", "],",
+                "a\"", ":{", "}}", "1.5e", "-0",
+            ]),
+            0..12,
+        ),
+        choices in prop::collection::vec((any::<prop::sample::Index>(), 0usize..40), 40),
+    ) {
+        let v = byte_complete(tokens.into_iter().map(|t| t.as_bytes().to_vec()).collect());
+        let constraint = Constraint::JsonSchema(schema);
+        if let Some((derived, nfa)) =
+            two_ways(&constraint, &v, Determinize::Derivatives, Determinize::Nfa)
+        {
+            assert_same_walk(&derived, &nfa, &choices)?;
         }
     }
 }

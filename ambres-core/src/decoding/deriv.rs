@@ -1,0 +1,1091 @@
+//! Hash-consed byte-level regex terms and their derivatives: the source of the derivative automaton.
+//!
+//! A regex becomes a graph of *terms* over bytes (byte ranges, literals, concatenation, alternation,
+//! bounded or unbounded repetition), each built once (hash-consing: equal terms are one id, so the string
+//! bodies, numbers and keys a schema repeats are one node). Unicode classes become their UTF-8 byte
+//! sequences. Repetition stays symbolic: `r{0,3000}` is one node, not 3,000 copies.
+//!
+//! The derivative of a term by a byte is the term of what may follow that byte (Brzozowski). It only looks
+//! at the front of a concatenation, so the first states of a huge regex cost what its first bytes need.
+//! Alternations are kept flat, sorted and without duplicates (associativity, commutativity, idempotence),
+//! and a derivative whose head is an alternation is distributed over it (Antimirov's partial derivatives),
+//! so the terms reachable by derivatives are finitely many: each automaton state is one term.
+//!
+//! Every term denotes a non-empty language except [`NOTHING`] (constructors turn every empty case into
+//! it), so a term is live exactly when it is not [`NOTHING`], and its fewest bytes to a match (computed
+//! when it is built, from its parts) is exact.
+//!
+//! The regex text comes through a small parser for the syntax the schema compiler writes (literals,
+//! escapes, classes, groups, alternation, the repetition operators); anything else (flags, Unicode
+//! property classes, nested class operations) goes through `regex-syntax`'s parser and is converted from
+//! its `Hir`, so both read the same language. Look-around cannot be a term: such a regex is left to the
+//! Thompson NFA (`None` from [`Terms::parse`]).
+
+use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+use std::sync::OnceLock;
+
+use regex_syntax::hir::{Class, ClassUnicode, ClassUnicodeRange, Hir, HirKind};
+use regex_syntax::utf8::Utf8Sequences;
+
+use crate::error::{Error, Result};
+
+/// A term's id in its [`Terms`].
+pub(crate) type TermId = u32;
+
+/// The empty language (no text matches).
+pub(crate) const NOTHING: TermId = 0;
+/// The empty text alone.
+pub(crate) const EMPTY: TermId = 1;
+
+/// No upper bound (repetition), or no match (distance).
+const UNBOUNDED: u32 = u32::MAX;
+
+/// Group nesting the own parser reads (well under `regex-syntax`'s nest limit of 250, which also counts
+/// repetitions; deeper text goes to `regex-syntax`, which decides).
+const NEST_LIMIT: usize = 100;
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+enum Term {
+    Nothing,
+    Empty,
+    /// One byte in `lo..=hi`.
+    Bytes(u8, u8),
+    /// These bytes (at least two).
+    Literal(Box<[u8]>),
+    /// `head` then `tail`; `head` is never a concatenation (right-nested), neither is empty.
+    Concat(TermId, TermId),
+    /// Any of at least two terms, sorted, distinct, none of them an alternation or [`NOTHING`].
+    Alt(Box<[TermId]>),
+    /// `body` between `min` and `max` ([`UNBOUNDED`]) times; `min` is 0 when `body` matches the empty text.
+    Repeat(TermId, u32, u32),
+}
+
+/// What is known about a term when it is built.
+#[derive(Clone, Copy, Debug)]
+struct Info {
+    nullable: bool,
+    /// Fewest bytes to a match (`UNBOUNDED` only for [`NOTHING`]).
+    distance: u32,
+    /// At least the distance of this term and of every term derivatives reach from it.
+    reach: u32,
+}
+
+/// A fast multiplicative hasher for term keys (ids and short byte strings; no untrusted collision risk
+/// beyond slowness).
+#[derive(Default, Clone, Copy)]
+struct TermHasher(u64);
+
+impl TermHasher {
+    #[inline]
+    fn add(&mut self, word: u64) {
+        self.0 = (self.0.rotate_left(5) ^ word).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+}
+
+impl Hasher for TermHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        let mut chunks = bytes.chunks_exact(8);
+        for chunk in &mut chunks {
+            self.add(u64::from_le_bytes(chunk.try_into().expect("eight bytes")));
+        }
+        let rest = chunks.remainder();
+        if !rest.is_empty() {
+            let mut word = [0u8; 8];
+            word[..rest.len()].copy_from_slice(rest);
+            self.add(u64::from_le_bytes(word) ^ ((rest.len() as u64) << 59));
+        }
+    }
+    fn write_u8(&mut self, n: u8) {
+        self.add(u64::from(n));
+    }
+    fn write_u32(&mut self, n: u32) {
+        self.add(u64::from(n));
+    }
+    fn write_u64(&mut self, n: u64) {
+        self.add(n);
+    }
+    fn write_usize(&mut self, n: usize) {
+        self.add(n as u64);
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+type TermMap<K, V> = HashMap<K, V, BuildHasherDefault<TermHasher>>;
+
+/// An arena of hash-consed terms.
+#[derive(Debug)]
+pub(crate) struct Terms {
+    terms: Vec<Term>,
+    info: Vec<Info>,
+    ids: TermMap<Term, TermId>,
+    /// Bytes held (estimated: both copies of each term, its info and the map's overhead).
+    bytes: usize,
+}
+
+impl Terms {
+    fn new() -> Terms {
+        let mut terms = Terms {
+            terms: Vec::new(),
+            info: Vec::new(),
+            ids: TermMap::default(),
+            bytes: 0,
+        };
+        let nothing = terms.intern(
+            Term::Nothing,
+            Info {
+                nullable: false,
+                distance: UNBOUNDED,
+                reach: 0,
+            },
+        );
+        let empty = terms.intern(
+            Term::Empty,
+            Info {
+                nullable: true,
+                distance: 0,
+                reach: 0,
+            },
+        );
+        debug_assert_eq!((nothing, empty), (NOTHING, EMPTY));
+        terms
+    }
+
+    /// The terms of `pattern` (whole-text match) and its root, or `None` when it has look-around
+    /// assertions (anchors, word boundaries), which terms cannot express.
+    ///
+    /// Errors: [`Error::InvalidRegex`] for text `regex-syntax` refuses; [`Error::LimitExceeded`]
+    /// (`max_nfa_bytes`) when the terms need more than `max_bytes`.
+    pub fn parse(pattern: &str, max_bytes: usize) -> Result<Option<(Terms, TermId)>> {
+        let mut terms = Terms::new();
+        let mut parser = Parser {
+            text: pattern,
+            pos: 0,
+            terms: &mut terms,
+            max_bytes,
+        };
+        let root = match parser.alternation(0) {
+            Ok(root) if parser.pos == pattern.len() => Some(root),
+            Ok(_) | Err(Unparsed::Syntax) => None,
+            Err(Unparsed::TooBig) => return Err(terms_limit(max_bytes)),
+        };
+        let root = match root {
+            Some(root) => root,
+            None => {
+                // The general parser, on a fresh arena.
+                terms = Terms::new();
+                let hir = regex_syntax::ParserBuilder::new()
+                    .unicode(true)
+                    .utf8(true)
+                    .build()
+                    .parse(pattern)
+                    .map_err(|err| Error::InvalidRegex {
+                        reason: err.to_string(),
+                    })?;
+                match terms.hir_term(&hir, max_bytes) {
+                    Ok(root) => root,
+                    Err(Unparsed::Syntax) => return Ok(None),
+                    Err(Unparsed::TooBig) => return Err(terms_limit(max_bytes)),
+                }
+            }
+        };
+        Ok(Some((terms, root)))
+    }
+
+    /// Terms built so far.
+    #[cfg(test)]
+    pub fn len(&self) -> usize {
+        self.terms.len()
+    }
+
+    /// Bytes held (estimated).
+    pub fn memory_bytes(&self) -> usize {
+        self.bytes
+    }
+
+    /// Whether `term` matches the empty text.
+    #[inline]
+    pub fn nullable(&self, term: TermId) -> bool {
+        self.info[term as usize].nullable
+    }
+
+    /// Fewest bytes from `term` to a match (`u32::MAX` for [`NOTHING`]).
+    #[inline]
+    pub fn distance(&self, term: TermId) -> u32 {
+        self.info[term as usize].distance
+    }
+
+    /// At least the distance of `term` and of every term its derivatives reach.
+    pub fn reach(&self, term: TermId) -> u32 {
+        self.info[term as usize].reach
+    }
+
+    /// Per byte, its class: bytes of one class lead every term reachable from `root` to the same
+    /// derivative (the class boundaries are those of every byte range and literal byte in the graph).
+    /// Returns the map and the number of classes.
+    pub fn byte_classes(&self, root: TermId) -> ([u8; 256], usize) {
+        let mut boundary = [false; 257];
+        let mut seen = vec![false; self.terms.len()];
+        let mut stack = vec![root];
+        let mut mark = |lo: u8, hi: u8| {
+            boundary[lo as usize] = true;
+            boundary[hi as usize + 1] = true;
+        };
+        while let Some(term) = stack.pop() {
+            if std::mem::replace(&mut seen[term as usize], true) {
+                continue;
+            }
+            match &self.terms[term as usize] {
+                Term::Nothing | Term::Empty => {}
+                &Term::Bytes(lo, hi) => mark(lo, hi),
+                Term::Literal(bytes) => bytes.iter().for_each(|&b| mark(b, b)),
+                &Term::Concat(head, tail) => stack.extend([head, tail]),
+                Term::Alt(items) => stack.extend(items.iter().copied()),
+                &Term::Repeat(body, _, _) => stack.push(body),
+            }
+        }
+        let mut classes = [0u8; 256];
+        let mut class = 0usize;
+        for byte in 0..256 {
+            if byte > 0 && boundary[byte] {
+                class += 1;
+            }
+            classes[byte] = class as u8;
+        }
+        (classes, class + 1)
+    }
+
+    /// The derivative of `term` by `byte`: the term of every text `t` such that `byte t` matches `term`.
+    pub fn derive(&mut self, term: TermId, byte: u8) -> TermId {
+        match &self.terms[term as usize] {
+            Term::Nothing | Term::Empty => NOTHING,
+            &Term::Bytes(lo, hi) => {
+                if (lo..=hi).contains(&byte) {
+                    EMPTY
+                } else {
+                    NOTHING
+                }
+            }
+            Term::Literal(bytes) => {
+                if bytes[0] == byte {
+                    let rest = bytes[1..].to_vec();
+                    self.literal(&rest)
+                } else {
+                    NOTHING
+                }
+            }
+            Term::Alt(items) => {
+                let items = items.clone();
+                let parts: Vec<TermId> =
+                    items.iter().map(|&item| self.derive(item, byte)).collect();
+                self.alt(parts)
+            }
+            &Term::Repeat(body, min, max) => {
+                let head = self.derive(body, byte);
+                if head == NOTHING {
+                    return NOTHING;
+                }
+                let max = if max == UNBOUNDED { UNBOUNDED } else { max - 1 };
+                let rest = self.repeat(body, min.saturating_sub(1), max);
+                self.distribute(head, rest)
+            }
+            Term::Concat(..) => {
+                // Along the chain: the head's derivative then the rest, and past a nullable head the same
+                // for the rest (iterative, so that a long chain of optional parts needs no deep stack).
+                let mut parts = Vec::new();
+                let mut at = term;
+                loop {
+                    match self.terms[at as usize] {
+                        Term::Concat(head, tail) => {
+                            let derived = self.derive(head, byte);
+                            if derived != NOTHING {
+                                let part = self.distribute(derived, tail);
+                                parts.push(part);
+                            }
+                            if !self.nullable(head) {
+                                break;
+                            }
+                            at = tail;
+                        }
+                        _ => {
+                            parts.push(self.derive(at, byte));
+                            break;
+                        }
+                    }
+                }
+                match parts.len() {
+                    1 => parts[0],
+                    _ => self.alt(parts),
+                }
+            }
+        }
+    }
+
+    /// `head` then `tail`, with an alternation `head` distributed: `(a|b)t` is `at|bt`.
+    fn distribute(&mut self, head: TermId, tail: TermId) -> TermId {
+        if tail == EMPTY {
+            return head;
+        }
+        match &self.terms[head as usize] {
+            Term::Alt(items) => {
+                let items = items.clone();
+                let parts: Vec<TermId> =
+                    items.iter().map(|&item| self.concat(item, tail)).collect();
+                self.alt(parts)
+            }
+            _ => self.concat(head, tail),
+        }
+    }
+
+    fn intern(&mut self, term: Term, info: Info) -> TermId {
+        if let Some(&id) = self.ids.get(&term) {
+            return id;
+        }
+        let payload = match &term {
+            Term::Literal(bytes) => bytes.len(),
+            Term::Alt(items) => items.len() * 4,
+            _ => 0,
+        };
+        self.bytes +=
+            2 * (std::mem::size_of::<Term>() + payload) + std::mem::size_of::<Info>() + 16;
+        let id = self.terms.len() as TermId;
+        self.ids.insert(term.clone(), id);
+        self.terms.push(term);
+        self.info.push(info);
+        id
+    }
+
+    fn bytes_range(&mut self, lo: u8, hi: u8) -> TermId {
+        if lo > hi {
+            return NOTHING;
+        }
+        self.intern(
+            Term::Bytes(lo, hi),
+            Info {
+                nullable: false,
+                distance: 1,
+                reach: 1,
+            },
+        )
+    }
+
+    fn literal(&mut self, bytes: &[u8]) -> TermId {
+        match bytes {
+            [] => EMPTY,
+            &[byte] => self.bytes_range(byte, byte),
+            _ => {
+                let len = u32::try_from(bytes.len()).unwrap_or(UNBOUNDED - 1);
+                self.intern(
+                    Term::Literal(bytes.into()),
+                    Info {
+                        nullable: false,
+                        distance: len,
+                        reach: len,
+                    },
+                )
+            }
+        }
+    }
+
+    /// `head` then `tail`.
+    fn concat(&mut self, head: TermId, tail: TermId) -> TermId {
+        if head == NOTHING || tail == NOTHING {
+            return NOTHING;
+        }
+        if head == EMPTY {
+            return tail;
+        }
+        if tail == EMPTY {
+            return head;
+        }
+        // Keep the chain right-nested: (a b) t is a (b t). Iterative over the head's chain.
+        let mut heads = Vec::new();
+        let mut at = head;
+        while let Term::Concat(first, rest) = self.terms[at as usize] {
+            heads.push(first);
+            at = rest;
+        }
+        heads.push(at);
+        let mut acc = tail;
+        for &part in heads.iter().rev() {
+            acc = self.link(part, acc);
+        }
+        acc
+    }
+
+    /// One link of a chain: `head` (not a concatenation, not empty) then `tail` (not empty).
+    fn link(&mut self, head: TermId, tail: TermId) -> TermId {
+        let (a, b) = (self.info[head as usize], self.info[tail as usize]);
+        let distance = a.distance.saturating_add(b.distance).min(UNBOUNDED - 1);
+        let reach = a
+            .reach
+            .saturating_add(b.distance)
+            .max(b.reach)
+            .min(UNBOUNDED - 1);
+        self.intern(
+            Term::Concat(head, tail),
+            Info {
+                nullable: a.nullable && b.nullable,
+                distance,
+                reach,
+            },
+        )
+    }
+
+    /// Any of `parts` (flattened, sorted, deduplicated).
+    fn alt(&mut self, parts: Vec<TermId>) -> TermId {
+        let mut items = Vec::with_capacity(parts.len());
+        for part in parts {
+            match &self.terms[part as usize] {
+                Term::Nothing => {}
+                Term::Alt(inner) => items.extend_from_slice(inner),
+                _ => items.push(part),
+            }
+        }
+        items.sort_unstable();
+        items.dedup();
+        match items.len() {
+            0 => NOTHING,
+            1 => items[0],
+            _ => {
+                let mut info = Info {
+                    nullable: false,
+                    distance: UNBOUNDED,
+                    reach: 0,
+                };
+                for &item in &items {
+                    let i = self.info[item as usize];
+                    info.nullable |= i.nullable;
+                    info.distance = info.distance.min(i.distance);
+                    info.reach = info.reach.max(i.reach);
+                }
+                self.intern(Term::Alt(items.into()), info)
+            }
+        }
+    }
+
+    /// Any of `terms` and of the literal `words`; many words become a trie (`ab|ac` is `a(?:b|c)`), so
+    /// that a derivative of a large `enum` touches only the alternatives that share the byte.
+    fn alt_with_words(&mut self, mut terms: Vec<TermId>, mut words: Vec<Vec<u8>>) -> TermId {
+        if terms.is_empty() && words.len() == 1 {
+            return self.literal(&words[0]);
+        }
+        if words.len() < TRIE_WORDS {
+            for word in &words {
+                let term = self.literal(word);
+                terms.push(term);
+            }
+        } else {
+            words.sort_unstable();
+            words.dedup();
+            let trie = self.trie(&words, 0, 0);
+            terms.push(trie);
+        }
+        if terms.len() == 1 {
+            return terms[0];
+        }
+        self.alt(terms)
+    }
+
+    /// The trie of `words` (sorted, distinct, sharing their first `common` bytes) past those bytes.
+    fn trie(&mut self, words: &[Vec<u8>], common: usize, level: usize) -> TermId {
+        let (first, last) = (&words[0][common..], &words[words.len() - 1][common..]);
+        if words.len() == 1 {
+            return self.literal(first);
+        }
+        let shared = first.iter().zip(last).take_while(|(a, b)| a == b).count();
+        if shared > 0 {
+            let head = self.literal(&first[..shared]);
+            let rest = self.trie(words, common + shared, level);
+            return self.concat(head, rest);
+        }
+        if level >= TRIE_DEPTH {
+            let parts = words.iter().map(|w| self.literal(&w[common..])).collect();
+            return self.alt(parts);
+        }
+        let mut parts = Vec::new();
+        let mut at = 0;
+        // Sorted: the word that ends here comes first.
+        if words[0].len() == common {
+            parts.push(EMPTY);
+            at = 1;
+        }
+        while at < words.len() {
+            let byte = words[at][common];
+            let end = at + words[at..].partition_point(|w| w[common] <= byte);
+            parts.push(self.trie(&words[at..end], common, level + 1));
+            at = end;
+        }
+        self.alt(parts)
+    }
+
+    /// `body` between `min` and `max` ([`UNBOUNDED`]) times.
+    fn repeat(&mut self, body: TermId, min: u32, max: u32) -> TermId {
+        if max < min {
+            return NOTHING;
+        }
+        if max == 0 || body == EMPTY {
+            return EMPTY;
+        }
+        if body == NOTHING {
+            return if min == 0 { EMPTY } else { NOTHING };
+        }
+        let b = self.info[body as usize];
+        // A body matching the empty text makes every count down to zero possible.
+        let min = if b.nullable { 0 } else { min };
+        if (min, max) == (1, 1) {
+            return body;
+        }
+        let distance = min.saturating_mul(b.distance).min(UNBOUNDED - 1);
+        let reach = if min == 0 {
+            b.reach
+        } else {
+            b.reach
+                .saturating_add((min - 1).saturating_mul(b.distance))
+                .min(UNBOUNDED - 1)
+        };
+        self.intern(
+            Term::Repeat(body, min, max),
+            Info {
+                nullable: min == 0,
+                distance,
+                reach,
+            },
+        )
+    }
+
+    /// The UTF-8 encodings of the characters of `class`.
+    fn class(&mut self, class: &ClassUnicode) -> TermId {
+        let mut parts = Vec::new();
+        for range in class.ranges() {
+            for sequence in Utf8Sequences::new(range.start(), range.end()) {
+                let mut acc = EMPTY;
+                for byte_range in sequence.as_slice().iter().rev() {
+                    let head = self.bytes_range(byte_range.start, byte_range.end);
+                    acc = self.concat(head, acc);
+                }
+                parts.push(acc);
+            }
+        }
+        self.alt(parts)
+    }
+
+    /// Converts `regex-syntax`'s `Hir` (recursion bounded by its nest limit).
+    fn hir_term(&mut self, hir: &Hir, max_bytes: usize) -> std::result::Result<TermId, Unparsed> {
+        if self.bytes > max_bytes {
+            return Err(Unparsed::TooBig);
+        }
+        Ok(match hir.kind() {
+            HirKind::Empty => EMPTY,
+            HirKind::Literal(literal) => self.literal(&literal.0),
+            HirKind::Class(Class::Unicode(class)) => self.class(class),
+            HirKind::Class(Class::Bytes(class)) => {
+                let parts = class
+                    .ranges()
+                    .iter()
+                    .map(|r| self.bytes_range(r.start(), r.end()))
+                    .collect();
+                self.alt(parts)
+            }
+            HirKind::Look(_) => return Err(Unparsed::Syntax),
+            HirKind::Repetition(repetition) => {
+                let body = self.hir_term(&repetition.sub, max_bytes)?;
+                self.repeat(body, repetition.min, repetition.max.unwrap_or(UNBOUNDED))
+            }
+            HirKind::Capture(capture) => self.hir_term(&capture.sub, max_bytes)?,
+            HirKind::Concat(items) => {
+                let parts = items
+                    .iter()
+                    .map(|item| self.hir_term(item, max_bytes))
+                    .collect::<std::result::Result<Vec<_>, _>>()?;
+                let mut acc = EMPTY;
+                for &part in parts.iter().rev() {
+                    acc = self.concat(part, acc);
+                }
+                acc
+            }
+            HirKind::Alternation(items) => {
+                let mut terms = Vec::new();
+                let mut words = Vec::new();
+                for item in items {
+                    match item.kind() {
+                        HirKind::Literal(literal) => words.push(literal.0.to_vec()),
+                        _ => terms.push(self.hir_term(item, max_bytes)?),
+                    }
+                }
+                self.alt_with_words(terms, words)
+            }
+        })
+    }
+}
+
+fn terms_limit(max_bytes: usize) -> Error {
+    Error::LimitExceeded {
+        limit: "max_nfa_bytes",
+        detail: format!("the regex's terms need more than {max_bytes} bytes"),
+    }
+}
+
+/// A parsed alternative.
+enum Branch {
+    Word(Vec<u8>),
+    Term(TermId),
+}
+
+/// Alternatives of literals that become one trie (fewer are kept as they are).
+const TRIE_WORDS: usize = 4;
+
+/// Trie levels built by recursion; the words past it stay one flat alternation.
+const TRIE_DEPTH: usize = 200;
+
+/// Why the own parser stopped.
+#[derive(Debug)]
+enum Unparsed {
+    /// Syntax it does not read (or invalid text): `regex-syntax` decides.
+    Syntax,
+    /// The terms outgrew the limit.
+    TooBig,
+}
+
+type Parsed<T> = std::result::Result<T, Unparsed>;
+
+/// One thing a class or an escape stands for.
+enum Atom {
+    Char(char),
+    Set(ClassUnicode),
+}
+
+/// The own parser (see the module documentation for what it reads).
+struct Parser<'a> {
+    text: &'a str,
+    pos: usize,
+    terms: &'a mut Terms,
+    max_bytes: usize,
+}
+
+impl Parser<'_> {
+    #[inline]
+    fn peek(&self) -> Option<char> {
+        self.text[self.pos..].chars().next()
+    }
+
+    #[inline]
+    fn peek_byte(&self, ahead: usize) -> Option<u8> {
+        self.text.as_bytes().get(self.pos + ahead).copied()
+    }
+
+    #[inline]
+    fn bump(&mut self) -> Option<char> {
+        let c = self.peek()?;
+        self.pos += c.len_utf8();
+        Some(c)
+    }
+
+    fn alternation(&mut self, depth: usize) -> Parsed<TermId> {
+        let mut branches = Vec::new();
+        let mut words = Vec::new();
+        loop {
+            match self.sequence(depth)? {
+                Branch::Word(word) => words.push(word),
+                Branch::Term(term) => branches.push(term),
+            }
+            if self.peek_byte(0) != Some(b'|') {
+                break;
+            }
+            self.pos += 1;
+        }
+        let term = self.terms.alt_with_words(branches, words);
+        if self.terms.bytes > self.max_bytes {
+            return Err(Unparsed::TooBig);
+        }
+        Ok(term)
+    }
+
+    /// One branch of an alternation: a literal (kept as bytes, so that many of them become one trie)
+    /// or a term.
+    fn sequence(&mut self, depth: usize) -> Parsed<Branch> {
+        let mut run: Vec<u8> = Vec::new();
+        let mut utf8 = [0u8; 4];
+        // The common case of an `enum` alternative: literal characters only.
+        loop {
+            let at = self.pos;
+            match self.peek_byte(0) {
+                None | Some(b'|' | b')') => return Ok(Branch::Word(run)),
+                // Not a literal; a group is parsed once, below.
+                Some(b'(' | b'[' | b'.') => break,
+                _ => {}
+            }
+            match self.atom(depth)? {
+                Ok(c) if !matches!(self.peek_byte(0), Some(b'*' | b'+' | b'?' | b'{')) => {
+                    run.extend_from_slice(c.encode_utf8(&mut utf8).as_bytes());
+                }
+                _ => {
+                    self.pos = at;
+                    break;
+                }
+            }
+        }
+        let mut term = self.terms_sequence(depth)?;
+        if !run.is_empty() {
+            let head = self.terms.literal(&run);
+            term = self.terms.concat(head, term);
+        }
+        Ok(Branch::Term(term))
+    }
+
+    /// The rest of a sequence as a term.
+    fn terms_sequence(&mut self, depth: usize) -> Parsed<TermId> {
+        if self.terms.bytes > self.max_bytes {
+            return Err(Unparsed::TooBig);
+        }
+        let mut items: Vec<TermId> = Vec::new();
+        let mut run: Vec<u8> = Vec::new();
+        let mut utf8 = [0u8; 4];
+        while let Some(byte) = self.peek_byte(0) {
+            if byte == b'|' || byte == b')' {
+                break;
+            }
+            let atom = self.atom(depth)?;
+            let quantifier = self.quantifier()?;
+            match (atom, quantifier) {
+                (Ok(c), None) => run.extend_from_slice(c.encode_utf8(&mut utf8).as_bytes()),
+                (atom, quantifier) => {
+                    if !run.is_empty() {
+                        items.push(self.terms.literal(&run));
+                        run.clear();
+                    }
+                    let term = match atom {
+                        Ok(c) => self.terms.literal(c.encode_utf8(&mut utf8).as_bytes()),
+                        Err(term) => term,
+                    };
+                    items.push(match quantifier {
+                        Some((min, max)) => self.terms.repeat(term, min, max),
+                        None => term,
+                    });
+                }
+            }
+        }
+        if !run.is_empty() {
+            items.push(self.terms.literal(&run));
+        }
+        let mut acc = EMPTY;
+        for &item in items.iter().rev() {
+            acc = self.terms.concat(item, acc);
+        }
+        Ok(acc)
+    }
+
+    /// One atom: a literal character (`Ok`, so that runs become one literal) or a term (`Err`).
+    fn atom(&mut self, depth: usize) -> Parsed<std::result::Result<char, TermId>> {
+        let c = self.bump().ok_or(Unparsed::Syntax)?;
+        Ok(match c {
+            '(' => {
+                if self.peek_byte(0) == Some(b'?') {
+                    if self.peek_byte(1) != Some(b':') {
+                        return Err(Unparsed::Syntax);
+                    }
+                    self.pos += 2;
+                }
+                if depth + 1 >= NEST_LIMIT {
+                    return Err(Unparsed::Syntax);
+                }
+                let inner = self.alternation(depth + 1)?;
+                if self.bump() != Some(')') {
+                    return Err(Unparsed::Syntax);
+                }
+                Err(inner)
+            }
+            '[' => {
+                let class = self.class()?;
+                Err(self.terms.class(&class))
+            }
+            '.' => Err(self.terms.class(&ClassUnicode::new([
+                ClassUnicodeRange::new('\0', '\x09'),
+                ClassUnicodeRange::new('\x0B', char::MAX),
+            ]))),
+            '\\' => match self.escape()? {
+                Atom::Char(c) => Ok(c),
+                Atom::Set(class) => Err(self.terms.class(&class)),
+            },
+            '^' | '$' | '*' | '+' | '?' | '{' | '}' | ']' | ')' => return Err(Unparsed::Syntax),
+            c => Ok(c),
+        })
+    }
+
+    /// A repetition operator after an atom, if any: `(min, max)`.
+    fn quantifier(&mut self) -> Parsed<Option<(u32, u32)>> {
+        let bounds = match self.peek_byte(0) {
+            Some(b'*') => (0, UNBOUNDED),
+            Some(b'+') => (1, UNBOUNDED),
+            Some(b'?') => (0, 1),
+            Some(b'{') => {
+                self.pos += 1;
+                let min = self.number()?;
+                let max = if self.peek_byte(0) == Some(b',') {
+                    self.pos += 1;
+                    if self.peek_byte(0) == Some(b'}') {
+                        UNBOUNDED
+                    } else {
+                        self.number()?
+                    }
+                } else {
+                    min
+                };
+                if self.peek_byte(0) != Some(b'}') || max < min {
+                    return Err(Unparsed::Syntax);
+                }
+                self.pos += 1;
+                if self.peek_byte(0) == Some(b'?') {
+                    self.pos += 1;
+                }
+                return self.single((min, max));
+            }
+            _ => return Ok(None),
+        };
+        self.pos += 1;
+        if self.peek_byte(0) == Some(b'?') {
+            self.pos += 1;
+        }
+        self.single(bounds)
+    }
+
+    /// A repetition operator must not follow another one (`regex-syntax` decides what that means).
+    fn single(&self, bounds: (u32, u32)) -> Parsed<Option<(u32, u32)>> {
+        match self.peek_byte(0) {
+            Some(b'*' | b'+' | b'?' | b'{') => Err(Unparsed::Syntax),
+            _ => Ok(Some(bounds)),
+        }
+    }
+
+    fn number(&mut self) -> Parsed<u32> {
+        let start = self.pos;
+        while self.peek_byte(0).is_some_and(|b| b.is_ascii_digit()) {
+            self.pos += 1;
+        }
+        let digits = &self.text[start..self.pos];
+        if digits.is_empty() || digits.len() > 9 {
+            return Err(Unparsed::Syntax);
+        }
+        digits.parse().map_err(|_| Unparsed::Syntax)
+    }
+
+    /// After a backslash.
+    fn escape(&mut self) -> Parsed<Atom> {
+        let c = self.bump().ok_or(Unparsed::Syntax)?;
+        Ok(match c {
+            'n' => Atom::Char('\n'),
+            't' => Atom::Char('\t'),
+            'r' => Atom::Char('\r'),
+            'f' => Atom::Char('\x0C'),
+            'v' => Atom::Char('\x0B'),
+            'a' => Atom::Char('\x07'),
+            'x' => Atom::Char(self.hex()?),
+            'd' | 'D' | 's' | 'S' | 'w' | 'W' => Atom::Set(perl_class(c)),
+            c if regex_syntax::is_escapeable_character(c) => Atom::Char(c),
+            _ => return Err(Unparsed::Syntax),
+        })
+    }
+
+    /// `\xHH` or `\x{H…}`, after the `x`.
+    fn hex(&mut self) -> Parsed<char> {
+        let digits = if self.peek_byte(0) == Some(b'{') {
+            let close = self.text[self.pos..].find('}').ok_or(Unparsed::Syntax)?;
+            let digits = &self.text[self.pos + 1..self.pos + close];
+            self.pos += close + 1;
+            if digits.is_empty() || digits.len() > 8 {
+                return Err(Unparsed::Syntax);
+            }
+            digits
+        } else {
+            let digits = self
+                .text
+                .get(self.pos..self.pos + 2)
+                .ok_or(Unparsed::Syntax)?;
+            self.pos += 2;
+            digits
+        };
+        if !digits.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return Err(Unparsed::Syntax);
+        }
+        let value = u32::from_str_radix(digits, 16).map_err(|_| Unparsed::Syntax)?;
+        char::from_u32(value).ok_or(Unparsed::Syntax)
+    }
+
+    /// A bracketed class, after the `[`.
+    fn class(&mut self) -> Parsed<ClassUnicode> {
+        let negated = self.peek_byte(0) == Some(b'^');
+        if negated {
+            self.pos += 1;
+        }
+        let mut class = ClassUnicode::empty();
+        let mut first = true;
+        loop {
+            let c = self.peek().ok_or(Unparsed::Syntax)?;
+            match c {
+                ']' if !first => {
+                    self.pos += 1;
+                    break;
+                }
+                '[' => return Err(Unparsed::Syntax),
+                '&' | '-' | '~' if self.peek_byte(1) == Some(c as u8) => {
+                    return Err(Unparsed::Syntax);
+                }
+                _ => {}
+            }
+            first = false;
+            let start = match self.class_atom()? {
+                Atom::Set(set) => {
+                    if self.peek_byte(0) == Some(b'-') && self.peek_byte(1) != Some(b']') {
+                        return Err(Unparsed::Syntax);
+                    }
+                    class.union(&set);
+                    continue;
+                }
+                Atom::Char(c) => c,
+            };
+            if self.peek_byte(0) == Some(b'-') && self.peek_byte(1).is_some_and(|b| b != b']') {
+                self.pos += 1;
+                let Atom::Char(end) = self.class_atom()? else {
+                    return Err(Unparsed::Syntax);
+                };
+                if end < start {
+                    return Err(Unparsed::Syntax);
+                }
+                class.push(ClassUnicodeRange::new(start, end));
+            } else {
+                class.push(ClassUnicodeRange::new(start, start));
+            }
+        }
+        if negated {
+            class.negate();
+        }
+        Ok(class)
+    }
+
+    fn class_atom(&mut self) -> Parsed<Atom> {
+        match self.bump().ok_or(Unparsed::Syntax)? {
+            '\\' => self.escape(),
+            c => Ok(Atom::Char(c)),
+        }
+    }
+}
+
+/// `\d`, `\s`, `\w` and their negations, as `regex-syntax` reads them with Unicode on (built once).
+fn perl_class(letter: char) -> ClassUnicode {
+    static CLASSES: [OnceLock<ClassUnicode>; 6] = [const { OnceLock::new() }; 6];
+    let at = "dDsSwW".find(letter).expect("a Perl class letter");
+    CLASSES[at]
+        .get_or_init(|| {
+            let text = format!("\\{letter}");
+            match regex_syntax::parse(&text).map(Hir::into_kind) {
+                Ok(HirKind::Class(Class::Unicode(class))) => class,
+                other => unreachable!("`{text}` is a Unicode class: {other:?}"),
+            }
+        })
+        .clone()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(pattern: &str) -> (Terms, TermId) {
+        Terms::parse(pattern, 1 << 26).unwrap().unwrap()
+    }
+
+    fn matches(terms: &mut Terms, root: TermId, text: &[u8]) -> bool {
+        let mut at = root;
+        for &byte in text {
+            at = terms.derive(at, byte);
+            if at == NOTHING {
+                return false;
+            }
+        }
+        terms.nullable(at)
+    }
+
+    /// The own parser and the `Hir` conversion give the same root term (hash-consing makes equal
+    /// structure one id) for the syntax the compiler writes.
+    #[test]
+    fn own_parser_and_hir_conversion_agree() {
+        for pattern in [
+            r#"\{"a":(?:"(?:[^"\\\x00-\x1F]|\\["\\/bfnrt]){0,3}"|-?(?:0|[1-9][0-9]*))\}"#,
+            "(?:ab|a|)c?d+e*",
+            r"[\x{E9}-\x{FF}x\-]{2,}",
+            r"\d\s\w\.[^a]",
+        ] {
+            let (mut own, own_root) = parse(pattern);
+            let mut general = Terms::new();
+            let hir = regex_syntax::parse(pattern).unwrap();
+            let general_root = general.hir_term(&hir, usize::MAX).unwrap();
+            for text in [
+                "{\"a\":\"xy\"}",
+                "abcdd",
+                "acd",
+                "ééx",
+                "1 a.b",
+                "{\"a\":-0}",
+            ] {
+                assert_eq!(
+                    matches(&mut own, own_root, text.as_bytes()),
+                    matches(&mut general, general_root, text.as_bytes()),
+                    "{pattern} on {text}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn repetition_stays_symbolic_and_distances_are_exact() {
+        let (mut terms, root) = parse("(?:[a-z]|é){2,3000}!");
+        assert!(terms.len() < 20, "{}", terms.len());
+        assert_eq!(terms.distance(root), 3);
+        let after = terms.derive(root, b'q');
+        assert_eq!(terms.distance(after), 2);
+        let half = terms.derive(after, 0xC3);
+        assert_eq!(terms.distance(half), 2);
+        assert!(terms.reach(root) >= 3);
+        assert!(matches(&mut terms, root, "aé!".as_bytes()));
+        assert!(!matches(&mut terms, root, b"a!"));
+        assert!(!matches(&mut terms, root, &[b'a', 0xC3, b'!']));
+    }
+
+    #[test]
+    fn empty_languages_are_nothing() {
+        let (_, root) = parse("a[^\\x00-\\x{10FFFF}]|b[^\\x00-\\x{10FFFF}]c");
+        assert_eq!(root, NOTHING);
+    }
+
+    #[test]
+    fn look_around_is_left_to_the_nfa_and_bad_text_is_invalid() {
+        assert!(Terms::parse("^a", 1 << 20).unwrap().is_none());
+        assert!(Terms::parse(r"a\b", 1 << 20).unwrap().is_none());
+        for bad in ["(a", "a{2,1}", "[z-a]", "*", r"\xZZ", "[a"] {
+            assert!(
+                matches!(Terms::parse(bad, 1 << 20), Err(Error::InvalidRegex { .. })),
+                "{bad}"
+            );
+        }
+        assert!(matches!(
+            Terms::parse("[a-z]{40}", 64),
+            Err(Error::LimitExceeded {
+                limit: "max_nfa_bytes",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn byte_classes_split_at_every_boundary() {
+        let (terms, root) = parse("[a-c]x|b");
+        let (classes, count) = terms.byte_classes(root);
+        assert_eq!(classes[b'a' as usize], classes[b'a' as usize]);
+        assert_ne!(classes[b'a' as usize], classes[b'b' as usize]);
+        assert_ne!(classes[b'b' as usize], classes[b'c' as usize]);
+        assert_ne!(classes[b'c' as usize], classes[b'd' as usize]);
+        assert_eq!(classes[0], classes[b'0' as usize]);
+        assert_eq!(count, 7);
+    }
+}
