@@ -52,6 +52,15 @@ impl PrefixReuse {
         PrefixReuse::keeping(prompt, common.min(prompt.len().saturating_sub(1)))
     }
 
+    /// All of `cached` when it is a prefix of `prompt` (or equal to it), `None` otherwise: for a backend whose
+    /// cache can be continued but not cut, and that kept the logits after the cached sequence's last item, so
+    /// a prompt equal to it needs no evaluation. Cost: one comparison per cached item.
+    pub fn continuing(cached: &[PrefixItem], prompt: &[PrefixItem]) -> Option<Self> {
+        prompt
+            .starts_with(cached)
+            .then(|| PrefixReuse::keeping(prompt, cached.len()))
+    }
+
     /// Keeps the first `keep` items of `prompt` (at most all): for a backend that must keep less than
     /// [`PrefixReuse::plan`] allows (one that evaluates images only as part of a whole prompt keeps none
     /// when an image is left to evaluate; one whose memory cannot drop a suffix keeps none).
@@ -116,6 +125,27 @@ mod tests {
         assert_eq!(PrefixReuse::plan(&cached, &diverged).positions(), 11);
         assert_eq!(PrefixReuse::plan(&[], &diverged).keep(), 0);
         assert_eq!(PrefixReuse::plan(&cached, &[]).keep(), 0);
+    }
+
+    #[test]
+    fn continuing_keeps_a_whole_prefix_or_nothing() {
+        let cached = [vec![image(1, 10)], tokens(&[1, 2])].concat();
+        let longer = [cached.clone(), tokens(&[3])].concat();
+        let plan = PrefixReuse::continuing(&cached, &longer).unwrap();
+        assert_eq!((plan.keep(), plan.positions()), (3, 12));
+        assert_eq!(plan.rest(&longer), &tokens(&[3])[..]);
+        // Equal: all of it, nothing left to evaluate (unlike `plan`, which keeps the last item back).
+        let equal = PrefixReuse::continuing(&cached, &cached).unwrap();
+        assert_eq!((equal.keep(), equal.positions()), (3, 12));
+        assert!(equal.rest(&cached).is_empty());
+        // A cache that diverges or runs past the prompt cannot be cut back: nothing.
+        assert_eq!(PrefixReuse::continuing(&longer, &cached), None);
+        let diverged = [vec![image(1, 10)], tokens(&[1, 9, 3])].concat();
+        assert_eq!(PrefixReuse::continuing(&cached, &diverged), None);
+        assert_eq!(
+            PrefixReuse::continuing(&[], &cached).map(|p| p.keep()),
+            Some(0)
+        );
     }
 
     #[test]

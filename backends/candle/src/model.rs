@@ -2,7 +2,7 @@
 
 use std::fmt;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use ambres_core::Error;
 use ambres_core::decoding::Vocabulary;
@@ -12,15 +12,14 @@ use tokenizers::Tokenizer;
 
 use crate::gguf::GgufFile;
 use crate::lora::LoraAdapter;
-use crate::session::{CandleSession, Snapshot};
+use crate::runtime::Snapshots;
+use crate::session::CandleSession;
 use crate::text::{SUPPORTED_ARCHITECTURES, TextWeights};
 
 /// Default context size in tokens (prompt plus generated text).
 pub const DEFAULT_CONTEXT_SIZE: usize = 4096;
 /// Default batch size (tokens per forward pass while evaluating a prompt).
 pub const DEFAULT_BATCH_SIZE: usize = 512;
-/// How many evaluated sequences a model keeps for later sessions to continue from.
-pub(crate) const MAX_SNAPSHOTS: usize = 4;
 
 /// The longest sequence candle-transformers' quantized llama can position (its rotary table).
 const LLAMA_MAX_POSITIONS: usize = 4096;
@@ -199,7 +198,7 @@ impl CandleBuilder {
         };
         Ok(CandleModel {
             inner: Arc::new(Shared {
-                snapshots: Mutex::new(Vec::new()),
+                snapshots: Snapshots::new(self.reuse_kv_cache),
                 pristine: weights,
                 plain_tokenizer: {
                     let mut plain = tokenizer.clone();
@@ -212,7 +211,6 @@ impl CandleBuilder {
                 bos,
                 context_size,
                 batch_size: self.batch_size,
-                reuse_kv_cache: self.reuse_kv_cache,
                 device: self.device,
                 name: format!("candle:{name}"),
                 model_path: self.model,
@@ -252,8 +250,8 @@ pub struct CandleModel {
 
 /// What every clone and session of a model shares.
 pub(crate) struct Shared {
-    /// Sequences evaluated by earlier sessions, most recent first.
-    pub(crate) snapshots: Mutex<Vec<Snapshot>>,
+    /// Sequences evaluated by earlier sessions (none kept without KV-cache reuse).
+    pub(crate) snapshots: Snapshots<TextWeights>,
     /// The weights with an empty KV cache.
     pub(crate) pristine: TextWeights,
     pub(crate) tokenizer: Tokenizer,
@@ -265,7 +263,6 @@ pub(crate) struct Shared {
     pub(crate) bos: Option<u32>,
     pub(crate) context_size: usize,
     pub(crate) batch_size: usize,
-    pub(crate) reuse_kv_cache: bool,
     pub(crate) device: Device,
     pub(crate) name: String,
     pub(crate) model_path: PathBuf,
@@ -317,9 +314,7 @@ impl CandleModel {
 
     /// Forgets the kept sequences, so the next session evaluates its prompt from scratch.
     pub fn clear_cache(&self) {
-        if let Ok(mut snapshots) = self.inner.snapshots.lock() {
-            snapshots.clear();
-        }
+        self.inner.snapshots.clear();
     }
 }
 

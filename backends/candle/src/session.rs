@@ -12,18 +12,11 @@
 use std::sync::Arc;
 
 use ambres_core::Error;
-use ambres_core::model::{Message, TokenSession};
+use ambres_core::model::{Message, PrefixItem as Item, TokenSession};
 
-use crate::model::{MAX_SNAPSHOTS, Shared};
+use crate::model::Shared;
 use crate::runtime::BACKEND;
 use crate::text::TextWeights;
-
-/// An evaluated sequence: the model value holding its KV cache, its tokens, and the logits after the last.
-pub(crate) struct Snapshot {
-    tokens: Vec<u32>,
-    weights: TextWeights,
-    logits: Vec<f32>,
-}
 
 /// One generation on a [`crate::CandleModel`]: created by `TokenModel::start`, driven by `LocalVlm`.
 ///
@@ -73,28 +66,15 @@ impl CandleSession {
                 shared.context_size
             )));
         }
-        let kept = if shared.reuse_kv_cache {
-            shared.snapshots.lock().ok().and_then(|mut snapshots| {
-                let best = snapshots
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, s)| prompt.starts_with(&s.tokens))
-                    .max_by_key(|(_, s)| s.tokens.len())
-                    .map(|(i, _)| i)?;
-                Some(snapshots.remove(best))
-            })
-        } else {
-            None
+        let items: Vec<Item> = prompt.iter().map(|&t| Item::Token(t)).collect();
+        let (weights, reused, logits) = match shared.snapshots.take_longest_prefix(&items) {
+            Some((plan, kept)) => (kept.state, plan.keep(), kept.logits),
+            None => (shared.pristine.clone(), 0, Vec::new()),
         };
-        let (weights, tokens, logits) = match kept {
-            Some(s) => (s.weights, s.tokens, s.logits),
-            None => (shared.pristine.clone(), Vec::new(), Vec::new()),
-        };
-        let reused = tokens.len();
         let mut session = CandleSession {
             shared,
             weights: Some(weights),
-            tokens,
+            tokens: prompt[..reused].to_vec(),
             logits,
             reused,
             evaluated: prompt.len() - reused,
@@ -154,21 +134,9 @@ impl CandleSession {
 
     /// Offers the current sequence to later sessions.
     fn keep(&self) {
-        if !self.shared.reuse_kv_cache {
-            return;
-        }
-        let Some(weights) = &self.weights else { return };
-        if let Ok(mut snapshots) = self.shared.snapshots.lock() {
-            snapshots.retain(|s| s.tokens != self.tokens);
-            snapshots.insert(
-                0,
-                Snapshot {
-                    tokens: self.tokens.clone(),
-                    weights: weights.clone(),
-                    logits: self.logits.clone(),
-                },
-            );
-            snapshots.truncate(MAX_SNAPSHOTS);
+        if let Some(weights) = &self.weights {
+            let items = self.tokens.iter().map(|&t| Item::Token(t));
+            self.shared.snapshots.keep(items, weights, &self.logits);
         }
     }
 }

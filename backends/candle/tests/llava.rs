@@ -234,6 +234,36 @@ fn a_later_turn_continues_the_cache_and_matches_a_fresh_evaluation() {
 }
 
 #[test]
+fn the_same_prompt_again_takes_the_kept_sequence_whole() {
+    let hf = require_fixture!(HF);
+    let model = LlavaBuilder::new(&hf).build().unwrap();
+    let dialogue = vec![prompts::task_turn(scene(32, 0), "Pick up the cube.")];
+    let mut first = model.start(&dialogue).unwrap();
+    let logits = first.logits().unwrap().to_vec();
+    let positions = first.positions();
+    drop(first);
+    let mut again = model.start(&dialogue).unwrap();
+    assert_eq!(
+        (again.reused_positions(), again.evaluated_positions()),
+        (positions, 0),
+        "the kept sequence carries its logits, so nothing is evaluated again"
+    );
+    assert_eq!(again.logits().unwrap(), &logits[..]);
+    // And the session goes on from there as a fresh one would.
+    let next = argmax(&logits);
+    again.accept(next).unwrap();
+    let mut fresh = LlavaBuilder::new(&hf)
+        .with_reuse_kv_cache(false)
+        .build()
+        .unwrap()
+        .start(&dialogue)
+        .unwrap();
+    fresh.accept(next).unwrap();
+    let diff = largest_difference(again.logits().unwrap(), fresh.logits().unwrap());
+    assert!(diff < 1e-4, "continued and fresh logits differ by {diff}");
+}
+
+#[test]
 fn the_ambres_turns_with_an_image_give_llama_cpps_greedy_tokens() {
     let hf = require_fixture!(HF);
     let text = require_fixture!(TEXT);

@@ -8,7 +8,7 @@ mod vision;
 use std::collections::HashMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use ambres_core::Error;
 use ambres_core::decoding::Vocabulary;
@@ -18,16 +18,15 @@ use ambres_core::segment::EmbeddingCache;
 use candle_core::safetensors::MmapedSafetensors;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
-use candle_transformers::models::llama::Llama;
+use candle_transformers::models::llama::{Cache, Llama};
 use serde_json::Value;
 use tokenizers::Tokenizer;
 
-use crate::model::{DEFAULT_BATCH_SIZE, MAX_SNAPSHOTS};
-use crate::runtime::candle_error;
+use crate::model::DEFAULT_BATCH_SIZE;
+use crate::runtime::{Snapshots, candle_error};
 use config::{LlavaConfig, Naming, read_json, weight_files};
 use preprocess::Preprocess;
 pub use session::LlavaSession;
-use session::Snapshot;
 use vision::VisionTower;
 
 /// Default number of images whose features a [`LlavaModel`] keeps.
@@ -229,10 +228,9 @@ impl LlavaBuilder {
                 bos: token_text("bos_token").and_then(|t| tokenizer.token_to_id(&t)),
                 tokenizer,
                 features: EmbeddingCache::new(self.image_cache),
-                snapshots: Mutex::new(Vec::new()),
+                snapshots: Snapshots::new(self.reuse_kv_cache),
                 context_size,
                 batch_size: self.batch_size,
-                reuse_kv_cache: self.reuse_kv_cache,
                 device: self.device,
             }),
         })
@@ -265,11 +263,11 @@ pub(crate) struct LlavaShared {
     pub(crate) bos: Option<u32>,
     /// Projected image features `[N, hidden]` by `Observation::id`.
     pub(crate) features: EmbeddingCache<Tensor>,
-    /// Sequences evaluated by earlier sessions, most recent first.
-    pub(crate) snapshots: Mutex<Vec<Snapshot>>,
+    /// Sequences evaluated by earlier sessions, holding the language model's cache (none kept without
+    /// KV-cache reuse).
+    pub(crate) snapshots: Snapshots<Cache>,
     pub(crate) context_size: usize,
     pub(crate) batch_size: usize,
-    pub(crate) reuse_kv_cache: bool,
     pub(crate) device: Device,
 }
 
@@ -377,9 +375,7 @@ impl LlavaModel {
 
     /// Forgets the kept sequences (not the image features).
     pub fn clear_cache(&self) {
-        if let Ok(mut snapshots) = self.inner.snapshots.lock() {
-            snapshots.clear();
-        }
+        self.inner.snapshots.clear();
     }
 }
 
@@ -421,5 +417,3 @@ impl TokenModel for LlavaModel {
         LlavaSession::start(Arc::clone(&self.inner), messages)
     }
 }
-
-pub(crate) const KEPT_SEQUENCES: usize = MAX_SNAPSHOTS;

@@ -4,21 +4,13 @@
 use std::sync::Arc;
 
 use ambres_core::Error;
-use ambres_core::model::{Message, PrefixItem as Item, PrefixReuse, TokenSession};
+use ambres_core::model::{Message, PrefixItem as Item, TokenSession};
 use ambres_core::scene::Observation;
 use candle_core::{DType, Tensor};
 use candle_transformers::models::llama::Cache;
 
-use super::{KEPT_SEQUENCES, LlavaShared};
+use super::LlavaShared;
 use crate::runtime::{BACKEND, candle_error};
-
-/// An evaluated sequence: its items, the cache holding it, and the logits after the last position.
-pub(crate) struct Snapshot {
-    items: Vec<Item>,
-    positions: usize,
-    cache: Cache,
-    logits: Vec<f32>,
-}
 
 /// One generation on a [`LlavaModel`](super::LlavaModel): created by `TokenModel::start`, driven by
 /// `LocalVlm`. When dropped it hands its sequence back to the model for later sessions to continue from.
@@ -111,21 +103,13 @@ impl LlavaSession {
                 shared.context_size
             )));
         }
-        let kept = if shared.reuse_kv_cache {
-            shared.snapshots.lock().ok().and_then(|mut snapshots| {
-                let best = snapshots
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, s)| PrefixReuse::plan(&s.items, &items).keep() == s.items.len())
-                    .max_by_key(|(_, s)| s.items.len())
-                    .map(|(i, _)| i)?;
-                Some(snapshots.remove(best))
-            })
-        } else {
-            None
-        };
-        let (cache, done, positions, logits) = match kept {
-            Some(s) => (s.cache, s.items, s.positions, s.logits),
+        let (cache, done, positions, logits) = match shared.snapshots.take_longest_prefix(&items) {
+            Some((plan, kept)) => (
+                kept.state,
+                kept.items,
+                plan.positions() as usize,
+                kept.logits,
+            ),
             None => (
                 Cache::new(true, DType::F32, &shared.config.text, &shared.device)
                     .map_err(|e| candle_error("cannot set up the KV cache", e))?,
@@ -253,22 +237,10 @@ impl LlavaSession {
 
     /// Offers the current sequence to later sessions.
     fn keep(&self) {
-        if !self.shared.reuse_kv_cache {
-            return;
-        }
-        let Some(cache) = &self.cache else { return };
-        if let Ok(mut snapshots) = self.shared.snapshots.lock() {
-            snapshots.retain(|s| s.items != self.items);
-            snapshots.insert(
-                0,
-                Snapshot {
-                    items: self.items.clone(),
-                    positions: self.positions,
-                    cache: cache.clone(),
-                    logits: self.logits.clone(),
-                },
-            );
-            snapshots.truncate(KEPT_SEQUENCES);
+        if let Some(cache) = &self.cache {
+            self.shared
+                .snapshots
+                .keep(self.items.iter().copied(), cache, &self.logits);
         }
     }
 }
