@@ -15,7 +15,7 @@ pub use blocking::run_blocking;
 pub use local::LocalVlm;
 pub use prefix::{PrefixItem, PrefixReuse};
 #[cfg(feature = "chat-template")]
-pub use template::ChatTemplate;
+pub use template::{ChatTemplate, read_folder_json};
 
 use std::fmt::Debug;
 use std::sync::Arc;

@@ -19,6 +19,23 @@ use serde::Serialize;
 /// The name the template is stored under in its environment.
 const NAME: &str = "chat";
 
+/// The JSON file `name` of the model folder `dir` (`config.json`, `tokenizer_config.json`,
+/// `preprocessor_config.json`, …), parsed; `None` when the folder has no such file. For the local backends
+/// that read a Hugging Face folder (candle's LLaVA, ort) as [`ChatTemplate::source_in_folder`] does.
+///
+/// # Errors
+/// [`Error::Io`] when the file cannot be read; [`Error::ModelFile`] (naming the file) when it is not JSON.
+pub fn read_folder_json(dir: &Path, name: &str) -> Result<Option<serde_json::Value>, Error> {
+    let path = dir.join(name);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    serde_json::from_slice(&bytes)
+        .map(Some)
+        .map_err(|e| Error::model_file(&path, format!("not JSON: {e}")))
+}
+
 /// A parsed chat template, ready to render. Cost: parsing once at load; a render is a pass over the
 /// template per prompt.
 pub struct ChatTemplate {
@@ -103,18 +120,17 @@ impl ChatTemplate {
             return Ok(Some((text, jinja.display().to_string())));
         }
         for name in ["chat_template.json", "tokenizer_config.json"] {
-            let path = dir.join(name);
-            if !path.is_file() {
+            let Some(json) = read_folder_json(dir, name)? else {
                 continue;
-            }
-            let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
-            let json: serde_json::Value = serde_json::from_slice(&bytes)
-                .map_err(|e| Error::model_file(&path, format!("not JSON: {e}")))?;
+            };
             if let Some(text) = json
                 .get("chat_template")
                 .and_then(serde_json::Value::as_str)
             {
-                return Ok(Some((text.to_owned(), path.display().to_string())));
+                return Ok(Some((
+                    text.to_owned(),
+                    dir.join(name).display().to_string(),
+                )));
             }
         }
         Ok(None)
@@ -181,6 +197,40 @@ mod tests {
     /// Gemma 3's template (abridged to the text path): a BOS, `user`/`model` turns, a system prompt folded
     /// into the first user turn, `.strip()` through pycompat.
     const GEMMA3: &str = "{{ bos_token }}{%- if messages[0]['role'] == 'system' -%}{%- set first_user_prefix = messages[0]['content'] + '\n\n' -%}{%- set loop_messages = messages[1:] -%}{%- else -%}{%- set first_user_prefix = \"\" -%}{%- set loop_messages = messages -%}{%- endif -%}{%- for message in loop_messages -%}{%- if (message['role'] == 'user') != (loop.index0 % 2 == 0) -%}{{ raise_exception(\"Conversation roles must alternate user/assistant/user/assistant/...\") }}{%- endif -%}{%- if (message['role'] == 'assistant') -%}{%- set role = \"model\" -%}{%- else -%}{%- set role = message['role'] -%}{%- endif -%}{{ '<start_of_turn>' + role + '\n' + (first_user_prefix if loop.first else \"\") }}{{ message['content'] | trim }}{{ '<end_of_turn>\n' }}{%- endfor -%}{%- if add_generation_prompt -%}{{'<start_of_turn>model\n'}}{%- endif -%}";
+
+    #[test]
+    fn folder_json_is_parsed_absent_or_a_model_file_error() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(
+            dir.path().join("config.json"),
+            br#"{"model_type": "llava"}"#,
+        )
+        .unwrap();
+        std::fs::write(dir.path().join("broken.json"), b"{\"model_type\":").unwrap();
+        std::fs::create_dir(dir.path().join("folder.json")).unwrap();
+        let json = read_folder_json(dir.path(), "config.json")
+            .unwrap()
+            .unwrap();
+        assert_eq!(json["model_type"], "llava");
+        assert!(
+            read_folder_json(dir.path(), "absent.json")
+                .unwrap()
+                .is_none()
+        );
+        // A folder by that name is not the file.
+        assert!(
+            read_folder_json(dir.path(), "folder.json")
+                .unwrap()
+                .is_none()
+        );
+        let err = read_folder_json(dir.path(), "broken.json").unwrap_err();
+        assert!(matches!(err, Error::ModelFile { .. }), "{err:?}");
+        let text = err.to_string();
+        assert!(
+            text.contains("broken.json") && text.contains("not JSON"),
+            "{text}"
+        );
+    }
 
     fn smollm2() -> ChatTemplate {
         ChatTemplate::new(SMOLLM2, "<|im_start|>", "<|im_end|>", "test").unwrap()

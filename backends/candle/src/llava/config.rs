@@ -5,22 +5,11 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use ambres_core::Error;
+use ambres_core::model::read_folder_json;
 use candle_transformers::models::clip::text_model::Activation;
 use candle_transformers::models::clip::vision_model::ClipVisionConfig;
 use candle_transformers::models::llama;
 use serde_json::Value;
-
-/// Reads `name` in `dir` as JSON; `None` when the file is absent.
-pub(crate) fn read_json(dir: &Path, name: &str) -> Result<Option<Value>, Error> {
-    let path = dir.join(name);
-    if !path.is_file() {
-        return Ok(None);
-    }
-    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
-    serde_json::from_slice(&bytes)
-        .map(Some)
-        .map_err(|e| Error::model_file(&path, format!("not JSON: {e}")))
-}
 
 /// Typed look-ups in one JSON object, with errors that name the file and the key.
 pub(crate) struct Keys<'a> {
@@ -147,7 +136,7 @@ impl LlavaConfig {
     /// `vision_config` objects themselves are required.
     pub(crate) fn read(dir: &Path) -> Result<Self, Error> {
         let path = dir.join("config.json");
-        let json = read_json(dir, "config.json")?.ok_or_else(|| {
+        let json = read_folder_json(dir, "config.json")?.ok_or_else(|| {
             Error::model_file(&path, "missing: a llava-hf folder has config.json")
         })?;
         let top = Keys {
@@ -333,7 +322,7 @@ impl LlavaConfig {
         };
         let mut eos = t.ids("eos_token_id")?;
         let generation_path = dir.join("generation_config.json");
-        if let Some(generation) = read_json(dir, "generation_config.json")? {
+        if let Some(generation) = read_folder_json(dir, "generation_config.json")? {
             let g = Keys {
                 path: &generation_path,
                 prefix: "",
@@ -468,7 +457,7 @@ impl LlavaConfig {
 /// else `model.safetensors`. An index that lists no shards is an [`Error::ModelFile`].
 pub(crate) fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, Error> {
     let index_path = dir.join("model.safetensors.index.json");
-    if let Some(index) = read_json(dir, "model.safetensors.index.json")? {
+    if let Some(index) = read_folder_json(dir, "model.safetensors.index.json")? {
         let map = index
             .get("weight_map")
             .and_then(Value::as_object)

@@ -12,7 +12,9 @@ use std::sync::Arc;
 
 use ambres_core::Error;
 use ambres_core::decoding::Vocabulary;
-use ambres_core::model::{Capabilities, ChatTemplate, LocalVlm, Message, TokenModel};
+use ambres_core::model::{
+    Capabilities, ChatTemplate, LocalVlm, Message, TokenModel, read_folder_json,
+};
 use ambres_core::scene::Observation;
 use ambres_core::segment::EmbeddingCache;
 use candle_core::safetensors::MmapedSafetensors;
@@ -24,7 +26,7 @@ use tokenizers::Tokenizer;
 
 use crate::model::DEFAULT_BATCH_SIZE;
 use crate::runtime::{Snapshots, candle_error};
-use config::{LlavaConfig, Naming, read_json, weight_files};
+use config::{LlavaConfig, Naming, weight_files};
 use preprocess::Preprocess;
 pub use session::LlavaSession;
 use vision::VisionTower;
@@ -150,7 +152,7 @@ impl LlavaBuilder {
                 ),
             )
         })?;
-        let tokenizer_config = read_json(dir, "tokenizer_config.json")?.unwrap_or_default();
+        let tokenizer_config = read_folder_json(dir, "tokenizer_config.json")?.unwrap_or_default();
         let token_text = |key: &str| special_token_text(&tokenizer_config, key);
         let mut eos = config.eos.clone();
         if let Some(id) = token_text("eos_token").and_then(|t| tokenizer.token_to_id(&t))

@@ -11,10 +11,11 @@
 use std::path::Path;
 
 use ambres_core::Error;
+use ambres_core::model::read_folder_json;
 use image::RgbImage;
 use serde_json::Value;
 
-use super::config::{Keys, read_json};
+use super::config::Keys;
 use crate::imageops::{Filter, resample};
 
 /// The most pixels a resize may produce (4096×4096; at `shortest_edge: 336` an aspect ratio up to about
@@ -82,7 +83,7 @@ impl Preprocess {
     /// crop 224, rescale 1/255, CLIP mean and std).
     pub(crate) fn read(dir: &Path, side: usize) -> Result<Self, Error> {
         let path = dir.join("preprocessor_config.json");
-        let json = read_json(dir, "preprocessor_config.json")?.ok_or_else(|| {
+        let json = read_folder_json(dir, "preprocessor_config.json")?.ok_or_else(|| {
             Error::model_file(
                 &path,
                 "missing: a llava-hf folder has preprocessor_config.json",

@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use ambres_core::Error;
+use ambres_core::model::read_folder_json;
 use serde_json::Value;
 
 /// The graph `name` of `dir`: `dir/onnx/NAME` (the transformers.js layout), else `dir/NAME`.
@@ -11,18 +12,6 @@ pub(crate) fn graph_path(dir: &Path, name: &str) -> Option<PathBuf> {
     [dir.join("onnx").join(name), dir.join(name)]
         .into_iter()
         .find(|p| p.is_file())
-}
-
-/// `dir/NAME` parsed as JSON, `None` when the file is absent.
-pub(crate) fn read_json(dir: &Path, name: &str) -> Result<Option<Value>, Error> {
-    let path = dir.join(name);
-    if !path.is_file() {
-        return Ok(None);
-    }
-    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
-    serde_json::from_slice(&bytes)
-        .map(Some)
-        .map_err(|e| Error::model_file(&path, format!("not JSON: {e}")))
 }
 
 /// `key` of `config`, or of its `text_config` (multimodal configs nest the language model's settings).
@@ -56,8 +45,8 @@ fn ids(value: Option<&Value>) -> Vec<u32> {
 
 impl ModelConfig {
     pub(crate) fn read(dir: &Path) -> Result<ModelConfig, Error> {
-        let config = read_json(dir, "config.json")?.unwrap_or(Value::Null);
-        let generation = read_json(dir, "generation_config.json")?.unwrap_or(Value::Null);
+        let config = read_folder_json(dir, "config.json")?.unwrap_or(Value::Null);
+        let generation = read_folder_json(dir, "generation_config.json")?.unwrap_or(Value::Null);
         let image_token = ["image_token_id", "image_token_index"]
             .iter()
             .find_map(|k| lookup(&config, k).and_then(Value::as_u64))
@@ -125,7 +114,7 @@ impl Preprocess {
         graph_size: Option<(usize, usize)>,
     ) -> Result<Preprocess, Error> {
         let path = dir.join("preprocessor_config.json");
-        let config = read_json(dir, "preprocessor_config.json")?.ok_or_else(|| {
+        let config = read_folder_json(dir, "preprocessor_config.json")?.ok_or_else(|| {
             Error::model_file(
                 &path,
                 "missing: the vision encoder needs its preprocessor config (image size, mean, std)",

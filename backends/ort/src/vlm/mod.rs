@@ -11,16 +11,16 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use ambres_core::decoding::Vocabulary;
-use ambres_core::model::{Capabilities, ChatTemplate, LocalVlm, Message, TokenModel};
+use ambres_core::model::{
+    Capabilities, ChatTemplate, LocalVlm, Message, TokenModel, read_folder_json,
+};
 use ambres_core::segment::EmbeddingCache;
 use ambres_core::{Error, Result};
 use ort::session::Session;
 use tokenizers::Tokenizer;
 
 use crate::runtime::{GraphOptimization, SessionSettings};
-use files::{
-    ModelConfig, Preprocess, continuation_tokenizer_json, graph_path, read_json, special_token_text,
-};
+use files::{ModelConfig, Preprocess, continuation_tokenizer_json, graph_path, special_token_text};
 use layout::Layout;
 pub use session::OrtVlmSession;
 use session::{ImageFeatures, KvState};
@@ -175,7 +175,7 @@ impl OrtVlmBuilder {
         let reply_tokenizer = continuation_tokenizer_json(&tokenizer_json)
             .and_then(|json| Tokenizer::from_bytes(&json).ok());
         let config = ModelConfig::read(dir)?;
-        let tokenizer_config = read_json(dir, "tokenizer_config.json")?.unwrap_or_default();
+        let tokenizer_config = read_folder_json(dir, "tokenizer_config.json")?.unwrap_or_default();
         let token_text = |key: &str| special_token_text(&tokenizer_config, key).unwrap_or_default();
         let mut eos = config.eos.clone();
         if let Some(id) = special_token_text(&tokenizer_config, "eos_token")
