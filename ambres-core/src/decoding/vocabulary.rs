@@ -371,6 +371,23 @@ impl Vocabulary {
         Some(&self.data[start as usize..end as usize])
     }
 
+    /// Whether the bytes of `ids` are exactly `text`: what [`TokenModel::encode`](crate::model::TokenModel::encode)
+    /// must check of a tokenizer's output before handing it over (a normalizer that prepends `▁`, or a
+    /// special or unknown id, spells something else). Cost: one comparison per byte of `text`.
+    pub fn spells(&self, ids: &[u32], text: &str) -> bool {
+        let mut rest = text.as_bytes();
+        for &id in ids {
+            match self
+                .token_bytes(id)
+                .and_then(|bytes| rest.strip_prefix(bytes))
+            {
+                Some(tail) => rest = tail,
+                None => return false,
+            }
+        }
+        rest.is_empty()
+    }
+
     /// The end-of-sequence ids, sorted.
     pub fn eos_ids(&self) -> &[u32] {
         &self.eos
@@ -545,6 +562,27 @@ mod tests {
         assert!(matches!(err, Error::Vocabulary { .. }), "{err:?}");
         let err = Vocabulary::new(vec![Some(b"a".to_vec())], vec![1]).unwrap_err();
         assert!(matches!(err, Error::Vocabulary { .. }), "{err:?}");
+    }
+
+    #[test]
+    fn spells_is_exact_byte_for_byte() {
+        let bytes = ["{", "\"", "\u{2581}{", "ab", "</s>"];
+        let v = Vocabulary::new(
+            bytes.iter().map(|b| Some(b.as_bytes().to_vec())).collect(),
+            vec![4],
+        )
+        .unwrap();
+        assert!(v.spells(&[0, 1], "{\""));
+        assert!(v.spells(&[3, 3], "abab"));
+        assert!(v.spells(&[], ""));
+        // A prepended `▁`, a missing or extra piece, another order, an EOS or unknown id: not the text.
+        assert!(!v.spells(&[2, 1], "{\""));
+        assert!(!v.spells(&[0], "{\""));
+        assert!(!v.spells(&[0, 1, 3], "{\""));
+        assert!(!v.spells(&[1, 0], "{\""));
+        assert!(!v.spells(&[0, 1, 4], "{\""));
+        assert!(!v.spells(&[0, 99], "{"));
+        assert!(!v.spells(&[], "{"));
     }
 
     #[test]

@@ -568,7 +568,9 @@ pub trait TokenModel: Send + Sync + Debug + 'static {
     fn start(&self, messages: &[Message]) -> Result<Self::Session>;
 
     /// The model's own (canonical) tokenization of `text` as part of a reply: no BOS, special tokens as
-    /// plain text. [`LocalVlm`] uses it to fast-forward the text a constraint forces
+    /// plain text, and tokens whose bytes are exactly `text` ([`Vocabulary::spells`] checks a tokenizer's
+    /// output: a normalizer may add a space the constraint never forced); `None` when they would not be.
+    /// [`LocalVlm`] uses it to fast-forward the text a constraint forces
     /// ([`crate::decoding::Guide::forced`]) through [`TokenSession::accept_many`]. `None`, the default: the
     /// model cannot tokenize, and forced text is generated token by token like any other.
     fn encode(&self, text: &str) -> Option<Vec<u32>> {

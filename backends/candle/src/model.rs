@@ -363,14 +363,10 @@ impl TokenModel for CandleModel {
     }
 }
 
-/// `tokenizer`'s ids for `text` when their bytes in `vocabulary` are exactly `text`, else `None`.
+/// `tokenizer`'s ids for `text` when they spell it in `vocabulary`, else `None`.
 fn encode_exactly(tokenizer: &Tokenizer, vocabulary: &Vocabulary, text: &str) -> Option<Vec<u32>> {
     let ids = tokenizer.encode(text, false).ok()?.get_ids().to_vec();
-    let mut spelled = Vec::with_capacity(text.len());
-    for &id in &ids {
-        spelled.extend_from_slice(vocabulary.token_bytes(id)?);
-    }
-    (spelled == text.as_bytes()).then_some(ids)
+    vocabulary.spells(&ids, text).then_some(ids)
 }
 
 #[cfg(test)]

@@ -397,8 +397,10 @@ impl TokenModel for LlamaCppModel {
         LlamaCppSession::start(Arc::clone(&self.inner), messages)
     }
 
-    /// [`LlamaCppModel::tokenize`]: the model's own tokenizer, so forced text is fast-forwarded.
+    /// [`LlamaCppModel::tokenize`]: the model's own tokenizer, so forced text is fast-forwarded; `None` when
+    /// its tokens do not spell `text` byte for byte (a SentencePiece vocabulary that adds a space prefix).
     fn encode(&self, text: &str) -> Option<Vec<u32>> {
-        Some(self.tokenize(text))
+        let ids = self.tokenize(text);
+        self.inner.vocabulary.spells(&ids, text).then_some(ids)
     }
 }

@@ -117,11 +117,7 @@ impl Shared {
     pub(crate) fn encode_reply(&self, text: &str) -> Option<Vec<u32>> {
         let tokenizer = self.reply_tokenizer.as_ref().unwrap_or(&self.tokenizer);
         let ids = tokenizer.encode(text, false).ok()?.get_ids().to_vec();
-        let mut spelled = Vec::with_capacity(text.len());
-        for &id in &ids {
-            spelled.extend_from_slice(self.vocabulary.token_bytes(id)?);
-        }
-        (spelled == text.as_bytes()).then_some(ids)
+        self.vocabulary.spells(&ids, text).then_some(ids)
     }
 
     fn prompt(&self, messages: &[Message]) -> Result<Prompt> {
