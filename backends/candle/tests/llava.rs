@@ -11,6 +11,8 @@
 //!   (llama.cpp issue 25814: shifted position embeddings, the class token's row fed as an image token), so
 //!   its image features are not those of the reference; see the test for what that leaves comparable.
 
+mod common;
+
 use std::path::Path;
 use std::sync::Arc;
 
@@ -502,38 +504,6 @@ fn bad_folders_are_typed_errors_that_name_the_problem() {
     assert!(err.to_string().contains("positions"), "{err}");
 }
 
-/// A copy of the GGUF at `from` with each tensor passed through `edit(name, tensor)` (all F32).
-fn rewrite_gguf(
-    from: &Path,
-    to: &Path,
-    edit: &dyn Fn(&str, candle_core::Tensor) -> candle_core::Tensor,
-) {
-    use candle_core::quantized::{GgmlDType, QTensor, gguf_file};
-    let cpu = candle_core::Device::Cpu;
-    let mut file = std::fs::File::open(from).unwrap();
-    let content = gguf_file::Content::read(&mut file).unwrap();
-    let mut names: Vec<&String> = content.tensor_infos.keys().collect();
-    names.sort();
-    let tensors: Vec<(&str, QTensor)> = names
-        .iter()
-        .map(|name| {
-            let t = content.tensor(&mut file, name, &cpu).unwrap();
-            let t = edit(name, t.dequantize(&cpu).unwrap());
-            (
-                name.as_str(),
-                QTensor::quantize(&t, GgmlDType::F32).unwrap(),
-            )
-        })
-        .collect();
-    let metadata: Vec<(&str, &gguf_file::Value)> = content
-        .metadata
-        .iter()
-        .map(|(k, v)| (k.as_str(), v))
-        .collect();
-    let refs: Vec<(&str, &QTensor)> = tensors.iter().map(|(n, t)| (*n, t)).collect();
-    gguf_file::write(&mut std::fs::File::create(to).unwrap(), &metadata, &refs).unwrap();
-}
-
 /// The colour of the uniform test image, and its normalized value per channel (CLIP mean and std).
 const UNIFORM: [u8; 3] = [200, 60, 30];
 
@@ -584,29 +554,13 @@ fn bug_neutral_copies(
             .contiguous()
             .unwrap()
     };
-    let context = |name: &str, t: Tensor, embeddings: &str, v: &str, o: &str| -> Tensor {
-        if name == embeddings {
-            let columns = t.dims()[1];
-            let mut factors = vec![1.0f32; columns];
-            factors[0] = 0.05;
-            t.broadcast_mul(&Tensor::new(factors, t.device()).unwrap())
-                .unwrap()
-        } else if name.ends_with(v) || name.ends_with(o) {
-            (t * 3.0).unwrap()
-        } else {
-            t
-        }
-    };
-
     let text_out = out.join("text.gguf");
-    rewrite_gguf(text, &text_out, &|name, t| {
-        context(
+    common::rewrite_gguf(text, &text_out, &|name, t| {
+        Some(common::context_sensitive(
             name,
             t,
-            "token_embd.weight",
-            "attn_v.weight",
-            "attn_output.weight",
-        )
+            common::GGUF_CONTEXT_TENSORS,
+        ))
     });
     let cpu = candle_core::Device::Cpu;
     let mut file = std::fs::File::open(mmproj).unwrap();
@@ -618,10 +572,12 @@ fn bug_neutral_copies(
         .unwrap();
     let class = class_token(&patch);
     let mmproj_out = out.join("mmproj.gguf");
-    rewrite_gguf(mmproj, &mmproj_out, &|name, t| match name {
-        "v.class_embd" => class.clone(),
-        "v.position_embd.weight" => same_rows(&t),
-        _ => t,
+    common::rewrite_gguf(mmproj, &mmproj_out, &|name, t| {
+        Some(match name {
+            "v.class_embd" => class.clone(),
+            "v.position_embd.weight" => same_rows(&t),
+            _ => t,
+        })
     });
 
     let hf_out = out.join("hf");
@@ -641,12 +597,14 @@ fn bug_neutral_copies(
     let tensors = tensors
         .into_iter()
         .map(|(name, t)| {
-            let t = context(
+            let t = common::context_sensitive(
                 &name,
                 t,
-                "language_model.model.embed_tokens.weight",
-                "self_attn.v_proj.weight",
-                "self_attn.o_proj.weight",
+                [
+                    "language_model.model.embed_tokens.weight",
+                    "self_attn.v_proj.weight",
+                    "self_attn.o_proj.weight",
+                ],
             );
             (name, t)
         })

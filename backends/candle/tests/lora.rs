@@ -11,6 +11,8 @@
 //! Both with the model's own `output.weight` and with a copy of the model whose output head is tied to the
 //! token embedding (no `output.weight`; the merge then starts from the embedding).
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -18,7 +20,6 @@ use ambres_candle::CandleBuilder;
 use ambres_core::Error;
 use ambres_core::model::{Message, TokenModel, TokenSession};
 use ambres_test_support::require_fixture;
-use candle_core::quantized::gguf_file;
 use candle_core::{Device, Tensor};
 
 const TINY_TEXT: &str = "models/tiny-llava/tiny-llava-text.gguf";
@@ -81,33 +82,10 @@ fn write_adapter(dir: &Path, r: usize, alpha: f32, modules: &[(&str, Tensor, Ten
 
 /// A copy of `model` without `output.weight`: its output head is the token embedding.
 fn tied_copy(model: &Path, dir: &Path) -> PathBuf {
-    let mut file = std::fs::File::open(model).unwrap();
-    let content = gguf_file::Content::read(&mut file).unwrap();
-    let mut names: Vec<&String> = content
-        .tensor_infos
-        .keys()
-        .filter(|n| *n != "output.weight")
-        .collect();
-    names.sort();
-    let tensors: Vec<(&str, candle_core::quantized::QTensor)> = names
-        .iter()
-        .map(|n| {
-            (
-                n.as_str(),
-                content.tensor(&mut file, n, &Device::Cpu).unwrap(),
-            )
-        })
-        .collect();
-    let metadata: Vec<(&str, &gguf_file::Value)> = content
-        .metadata
-        .iter()
-        .map(|(k, v)| (k.as_str(), v))
-        .collect();
-    let refs: Vec<(&str, &candle_core::quantized::QTensor)> =
-        tensors.iter().map(|(n, t)| (*n, t)).collect();
     let path = dir.join("tiny-tied.gguf");
-    let mut out = std::fs::File::create(&path).unwrap();
-    gguf_file::write(&mut out, &metadata, &refs).unwrap();
+    common::rewrite_gguf(model, &path, &|name, t| {
+        (name != "output.weight").then_some(t)
+    });
     path
 }
 

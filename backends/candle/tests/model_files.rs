@@ -1,22 +1,13 @@
 //! Bad model files are typed errors, found before any weight is read: a GGUF whose architecture candle
 //! does not load (the message names the ones it does), one without an architecture, a file that is not
-//! GGUF, a folder, a missing path. The GGUFs are written here with candle's own GGUF writer (metadata only,
-//! no tensors), so no fixture is needed.
+//! GGUF, a folder, a missing path. The GGUFs are written with candle's own GGUF writer
+//! (`common::write_gguf`: metadata only, no tensors), so no fixture is needed.
 
-use std::path::{Path, PathBuf};
+mod common;
 
 use ambres_candle::{CandleBuilder, SUPPORTED_ARCHITECTURES};
 use ambres_core::Error;
-use candle_core::quantized::gguf_file::{self, Value};
-
-/// A metadata-only GGUF at `dir/name` with `metadata`.
-fn write_gguf(dir: &Path, name: &str, metadata: &[(&str, Value)]) -> PathBuf {
-    let path = dir.join(name);
-    let mut file = std::fs::File::create(&path).unwrap();
-    let pairs: Vec<(&str, &Value)> = metadata.iter().map(|(k, v)| (*k, v)).collect();
-    gguf_file::write(&mut file, &pairs, &[]).unwrap();
-    path
-}
+use candle_core::quantized::gguf_file::Value;
 
 fn message(error: &Error) -> String {
     error.to_string()
@@ -25,13 +16,14 @@ fn message(error: &Error) -> String {
 #[test]
 fn an_unsupported_architecture_is_unsupported_and_names_the_supported_ones() {
     let dir = tempfile::tempdir().unwrap();
-    let path = write_gguf(
-        dir.path(),
-        "phi3.gguf",
+    let path = dir.path().join("phi3.gguf");
+    common::write_gguf(
+        &path,
         &[
-            ("general.architecture", Value::String("phi3".into())),
-            ("general.name", Value::String("not loadable here".into())),
+            ("general.architecture", &Value::String("phi3".into())),
+            ("general.name", &Value::String("not loadable here".into())),
         ],
+        &[],
     );
     let error = CandleBuilder::new(&path).build().unwrap_err();
     assert!(matches!(error, Error::Unsupported { .. }), "{error:?}");
@@ -46,10 +38,11 @@ fn an_unsupported_architecture_is_unsupported_and_names_the_supported_ones() {
 #[test]
 fn a_gguf_without_an_architecture_is_a_model_file_error() {
     let dir = tempfile::tempdir().unwrap();
-    let path = write_gguf(
-        dir.path(),
-        "anonymous.gguf",
-        &[("general.name", Value::String("no architecture".into()))],
+    let path = dir.path().join("anonymous.gguf");
+    common::write_gguf(
+        &path,
+        &[("general.name", &Value::String("no architecture".into()))],
+        &[],
     );
     let error = CandleBuilder::new(&path).build().unwrap_err();
     assert!(matches!(error, Error::ModelFile { .. }), "{error:?}");
@@ -60,10 +53,11 @@ fn a_gguf_without_an_architecture_is_a_model_file_error() {
 fn a_supported_architecture_without_a_readable_tokenizer_asks_for_tokenizer_json() {
     // The architecture passes; the GGUF holds no byte-level BPE vocabulary to read.
     let dir = tempfile::tempdir().unwrap();
-    let path = write_gguf(
-        dir.path(),
-        "empty-llama.gguf",
-        &[("general.architecture", Value::String("llama".into()))],
+    let path = dir.path().join("empty-llama.gguf");
+    common::write_gguf(
+        &path,
+        &[("general.architecture", &Value::String("llama".into()))],
+        &[],
     );
     let error = CandleBuilder::new(&path).build().unwrap_err();
     assert!(matches!(error, Error::Unsupported { .. }), "{error:?}");

@@ -7,7 +7,9 @@
 //! The fixture keeps a constant 20 in dimension 0 of every embedding, which after RMSNorm drowns the
 //! context: its logits barely move from step to step, so a wrong position or cache would go unseen. The
 //! test runs a copy with that dimension scaled down and the attention's value and output projections
-//! scaled up (written here with candle's GGUF writer), and checks that the logits do move with the context.
+//! scaled up (written with candle's GGUF writer, `common::rewrite_gguf`), and checks that the logits do move with the context.
+
+mod common;
 
 use std::path::{Path, PathBuf};
 
@@ -15,8 +17,6 @@ use ambres_candle::CandleBuilder;
 use ambres_core::model::{Message, TokenModel, TokenSession};
 use ambres_llama_cpp::LlamaCppBuilder;
 use ambres_test_support::require_fixture;
-use candle_core::quantized::{GgmlDType, QTensor, gguf_file};
-use candle_core::{Device, Tensor};
 
 const TINY_TEXT: &str = "models/tiny-llava/tiny-llava-text.gguf";
 
@@ -27,44 +27,16 @@ fn largest_difference(a: &[f32], b: &[f32]) -> f32 {
         .fold(0.0f32, f32::max)
 }
 
-/// A copy of the tiny model where the context matters: embedding dimension 0 × 0.05, attention value and
-/// output projections × 3.
+/// A copy of the tiny model where the context matters ([`common::context_sensitive`]).
 fn context_sensitive_copy(model: &Path, dir: &Path) -> PathBuf {
-    let mut file = std::fs::File::open(model).unwrap();
-    let content = gguf_file::Content::read(&mut file).unwrap();
-    let mut names: Vec<&String> = content.tensor_infos.keys().collect();
-    names.sort();
-    let tensors: Vec<(&str, QTensor)> = names
-        .iter()
-        .map(|name| {
-            let tensor = content.tensor(&mut file, name, &Device::Cpu).unwrap();
-            let weights = tensor.dequantize(&Device::Cpu).unwrap();
-            let scaled = if name.as_str() == "token_embd.weight" {
-                let columns = weights.dims()[1];
-                let mut factors = vec![1.0f32; columns];
-                factors[0] = 0.05;
-                let factors = Tensor::from_vec(factors, columns, &Device::Cpu).unwrap();
-                weights.broadcast_mul(&factors).unwrap()
-            } else if name.ends_with("attn_v.weight") || name.ends_with("attn_output.weight") {
-                (weights * 3.0).unwrap()
-            } else {
-                weights
-            };
-            (
-                name.as_str(),
-                QTensor::quantize(&scaled, GgmlDType::F32).unwrap(),
-            )
-        })
-        .collect();
-    let metadata: Vec<(&str, &gguf_file::Value)> = content
-        .metadata
-        .iter()
-        .map(|(k, v)| (k.as_str(), v))
-        .collect();
-    let refs: Vec<(&str, &QTensor)> = tensors.iter().map(|(n, t)| (*n, t)).collect();
     let path = dir.join("tiny-context-sensitive.gguf");
-    let mut out = std::fs::File::create(&path).unwrap();
-    gguf_file::write(&mut out, &metadata, &refs).unwrap();
+    common::rewrite_gguf(model, &path, &|name, t| {
+        Some(common::context_sensitive(
+            name,
+            t,
+            common::GGUF_CONTEXT_TENSORS,
+        ))
+    });
     path
 }
 
