@@ -3,10 +3,12 @@
 //! `demo --segmenter sam2|dinov2` (the tiny SAM2 graphs, the real DINOv2 weights), and the refusals of
 //! incomplete or misplaced options (exit code 2, before any model is loaded); and `examples/ort.rs`.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
 
 use ambres_test_support::require_fixture;
+use common::{Refusal, ambres, assert_random_dialogue_ran, assert_refused, demo_masks, stderr};
 
 #[path = "../examples/ort.rs"]
 #[allow(dead_code)]
@@ -16,19 +18,6 @@ const TINY_VLM: &str = "onnx/tiny-vlm/reference.json";
 const SAM2_ENCODER: &str = "onnx/tiny-sam2/encoder.onnx";
 const SAM2_DECODER: &str = "onnx/tiny-sam2/decoder.onnx";
 const DINOV2: &str = "onnx/dinov2/vit_s_focus_tokens.onnx";
-
-fn ambres(args: &[&str], paths: &[(&str, &Path)]) -> Output {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_ambres"));
-    command.args(args).stdin(Stdio::null());
-    for (flag, path) in paths {
-        command.arg(flag).arg(path);
-    }
-    command.output().expect("the ambres binary runs")
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
 
 fn vlm_dir(reference: PathBuf) -> PathBuf {
     reference.parent().unwrap().to_path_buf()
@@ -56,19 +45,7 @@ fn ask_runs_the_dialogue_through_the_onnx_vlm() {
             ("--out", out_dir.path()),
         ],
     );
-    // Resolved (0), unresolved (4) or nothing in the scene (5): the random model decides which.
-    assert!(
-        matches!(out.status.code(), Some(0 | 4 | 5)),
-        "{:?}: {}",
-        out.status,
-        stderr(&out)
-    );
-    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(json["turns"][0]["turn"], "ground", "{json}");
-    assert!(
-        json["turns"][0]["reply"]["task_objects"].is_array(),
-        "{json}"
-    );
+    assert_random_dialogue_ran(&out);
 }
 
 #[test]
@@ -110,28 +87,6 @@ fn eval_runs_through_the_onnx_vlm() {
     assert_eq!(json["metrics"]["samples"], 2);
 }
 
-/// `demo` with a segmenter: every located object gets a mask of the scene's size.
-fn demo_masks(segmenter: &str, graphs: &[(&str, &Path)]) -> Vec<serde_json::Value> {
-    let out_dir = tempfile::tempdir().unwrap();
-    let mut paths = graphs.to_vec();
-    paths.push(("--out", out_dir.path()));
-    let out = ambres(&["demo", "--segmenter", segmenter], &paths);
-    assert!(out.status.success(), "{}", stderr(&out));
-    let resolution: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out_dir.path().join("resolution.json")).unwrap())
-            .unwrap();
-    let located = resolution["located"].as_array().unwrap().clone();
-    assert!(!located.is_empty(), "{resolution}");
-    for object in &located {
-        assert_eq!(
-            object["mask"]["size"],
-            serde_json::json!([480, 640]),
-            "{object}"
-        );
-    }
-    located
-}
-
 #[test]
 fn demo_segments_with_sam2_and_dinov2() {
     let encoder = require_fixture!(SAM2_ENCODER);
@@ -147,9 +102,6 @@ fn demo_segments_with_sam2_and_dinov2() {
         assert!(object["score"].as_f64().unwrap() < 1.0, "{object}");
     }
 }
-
-/// Arguments, path options, and a piece of the expected error.
-type Refusal<'a> = (&'a [&'a str], Vec<(&'a str, &'a Path)>, &'a str);
 
 #[test]
 fn incomplete_or_misplaced_ort_options_are_refused() {
@@ -208,11 +160,7 @@ fn incomplete_or_misplaced_ort_options_are_refused() {
             "--ctx",
         ),
     ];
-    for (args, paths, needle) in cases {
-        let out = ambres(args, &paths);
-        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", stderr(&out));
-        assert!(stderr(&out).contains(needle), "{args:?}: {}", stderr(&out));
-    }
+    assert_refused(&cases);
 }
 
 #[test]
@@ -245,13 +193,7 @@ fn ctx_sets_the_onnx_vlm_context() {
     let out = ask("20");
     assert!(!out.status.success(), "{:?}", out.status);
     assert!(stderr(&out).contains("context of 20"), "{}", stderr(&out));
-    let out = ask("1024");
-    assert!(
-        matches!(out.status.code(), Some(0 | 4 | 5)),
-        "{:?}: {}",
-        out.status,
-        stderr(&out)
-    );
+    assert_random_dialogue_ran(&ask("1024"));
 }
 
 #[tokio::test]
