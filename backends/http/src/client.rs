@@ -155,15 +155,17 @@ impl HttpVlm {
             let _ = resolved.set(Resolved {
                 kind,
                 model: model.clone(),
-                logprobs: b.logprobs.unwrap_or(kind.gives_logprobs()),
+                logprobs: b.logprobs.unwrap_or(server::gives_logprobs(kind, None)),
             });
         }
         // Without a kind nothing is known yet: only what every kind has (and what was said outright).
         let capabilities = capabilities_of(
             b.image_input,
             b.server_kind.is_some_and(ServerKind::enforces_regex),
-            b.logprobs
-                .unwrap_or(b.server_kind.is_some_and(ServerKind::gives_logprobs)),
+            b.logprobs.unwrap_or(
+                b.server_kind
+                    .is_some_and(|kind| server::gives_logprobs(kind, None)),
+            ),
         );
         Ok(HttpVlm {
             http,
@@ -218,7 +220,7 @@ impl HttpVlm {
         self.resolved
             .get_or_try_init(|| async {
                 let (kind, listed, detected_logprobs) = match self.kind {
-                    Some(kind) => (kind, None, kind.gives_logprobs()),
+                    Some(kind) => (kind, None, server::gives_logprobs(kind, None)),
                     None => {
                         let detected = self.probe_kind().await?;
                         tracing::info!(
@@ -256,38 +258,29 @@ impl HttpVlm {
             .await?
             .map(|json| ModelList::from_json(&json));
         let owner = list.as_ref().and_then(ModelList::owner_kind);
-        let (kind, logprobs) = match owner {
+        let mut ollama_version = None;
+        let kind = match owner {
             Some(OwnerKind::Vllm) => {
-                let kind =
-                    server::vllm_kind(self.probe(&self.endpoints.vllm_version()).await?.as_ref());
-                (kind, kind.gives_logprobs())
+                server::vllm_kind(self.probe(&self.endpoints.vllm_version()).await?.as_ref())
             }
-            Some(OwnerKind::LlamaServer) => (
-                ServerKind::LlamaServer,
-                ServerKind::LlamaServer.gives_logprobs(),
-            ),
+            Some(OwnerKind::LlamaServer) => ServerKind::LlamaServer,
             None => {
                 let ollama = self.probe(&self.endpoints.ollama_version()).await?;
                 if server::is_ollama_version(ollama.as_ref()) {
-                    (
-                        ServerKind::Ollama,
-                        server::ollama_gives_logprobs(ollama.as_ref()),
-                    )
+                    ollama_version = ollama;
+                    ServerKind::Ollama
                 } else if server::is_llama_props(
                     self.probe(&self.endpoints.llama_props()).await?.as_ref(),
                 ) {
-                    (
-                        ServerKind::LlamaServer,
-                        ServerKind::LlamaServer.gives_logprobs(),
-                    )
+                    ServerKind::LlamaServer
                 } else {
-                    (ServerKind::OpenAi, ServerKind::OpenAi.gives_logprobs())
+                    ServerKind::OpenAi
                 }
             }
         };
         Ok(Detected {
             kind,
-            logprobs,
+            logprobs: server::gives_logprobs(kind, ollama_version.as_ref()),
             models: list,
         })
     }
@@ -337,7 +330,9 @@ impl HttpVlm {
     }
 
     /// `Error::Unsupported` for what the fixed capabilities lack, saying why for this client: images off,
-    /// log-probabilities or regexes not given by the kind, or not known because no kind was set.
+    /// log-probabilities or regexes not given by the kind, or not known because no kind was set. This is
+    /// the whole of `Capabilities::check` for this client (JSON Schemas are always enforced, see
+    /// `capabilities_of`), with reasons in place of its generic messages.
     fn refuse_unserved(&self, request: &ChatRequest) -> Result<()> {
         let caps = self.capabilities;
         let unknown = "this client was built without a server kind, so it could not know before the \
@@ -556,7 +551,6 @@ impl Vlm for HttpVlm {
         request.validate()?;
         // What the capabilities lack is refused here, before detection and before anything is sent.
         self.refuse_unserved(&request)?;
-        self.capabilities.check(&request, &self.name())?;
         let checker = match request.constraint() {
             Some(constraint) => Some(self.checkers.get(constraint)?),
             None => None,

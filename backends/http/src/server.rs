@@ -25,7 +25,7 @@
 //! before anything is sent, and [`crate::HttpVlm`]'s capabilities never change:
 //!
 //! - [`crate::HttpVlmBuilder::with_logprobs`] says so explicitly, whatever the kind;
-//! - otherwise a configured or detected kind decides ([`ServerKind::gives_logprobs`]): every kind gives
+//! - otherwise a configured or detected kind decides: every kind gives
 //!   them (llama-server builds since December 2024, whose `/props` build number cannot tell, because a
 //!   build from a source archive reports `b1`), except Ollama, where detection reads `/api/version`: 0.12.11
 //!   and later give them; an older or unparsable version (source builds say `0.0.0`) does not;
@@ -85,19 +85,6 @@ impl ServerKind {
     /// refused with `Error::Unsupported`).
     pub fn enforces_regex(self) -> bool {
         matches!(self, ServerKind::Vllm | ServerKind::VllmLegacy)
-    }
-
-    /// Whether this kind of server gives top log-probabilities when nothing else is known: true for every
-    /// kind (llama-server since its December 2024 builds, Ollama since 0.12.11; see the [module
-    /// documentation](self) for how detection refines Ollama's answer).
-    pub fn gives_logprobs(self) -> bool {
-        match self {
-            ServerKind::OpenAi
-            | ServerKind::Vllm
-            | ServerKind::VllmLegacy
-            | ServerKind::LlamaServer
-            | ServerKind::Ollama => true,
-        }
     }
 
     /// Parses a setting that may also be `auto` (→ `None`: detect).
@@ -213,19 +200,34 @@ pub(crate) fn is_ollama_version(reply: Option<&Value>) -> bool {
 /// The first Ollama release whose `/api/chat` returns log-probabilities.
 pub(crate) const OLLAMA_LOGPROBS_SINCE: (u32, u32, u32) = (0, 12, 11);
 
-/// Whether the Ollama of this `/api/version` reply gives log-probabilities: 0.12.11 or later. A version
-/// that does not parse as `major.minor.patch` (source builds report `0.0.0`, which parses and is older)
-/// counts as older: [`crate::HttpVlmBuilder::with_logprobs`] overrides it.
-pub(crate) fn ollama_gives_logprobs(reply: Option<&Value>) -> bool {
-    let text = reply
-        .and_then(|v| v.get("version"))
-        .and_then(Value::as_str)
-        .unwrap_or("");
-    let mut parts = text
-        .trim_start_matches('v')
-        .split(['.', '-', '+'])
-        .map(|p| p.parse::<u32>());
+/// Whether a server of `kind` gives top log-probabilities when nothing is said outright (the one place
+/// this is decided; see the [module documentation](self)): every kind does (llama-server since its December
+/// 2024 builds), except an Ollama whose `/api/version` reply was read (`ollama_version`) and is older than
+/// 0.12.11. A kind configured without detection has no version read and is taken to be recent.
+pub(crate) fn gives_logprobs(kind: ServerKind, ollama_version: Option<&Value>) -> bool {
+    match (kind, ollama_version) {
+        (ServerKind::Ollama, Some(reply)) => ollama_gives_logprobs(reply),
+        _ => true,
+    }
+}
+
+/// Whether the Ollama of this `/api/version` reply gives log-probabilities: 0.12.11 or later, a
+/// pre-release of 0.12.11 (`0.12.11-rc1`) not counting as the release. A version that does not parse as
+/// `major.minor.patch` (source builds report `0.0.0`, which parses and is older) counts as older:
+/// [`crate::HttpVlmBuilder::with_logprobs`] overrides it.
+fn ollama_gives_logprobs(reply: &Value) -> bool {
+    let text = reply.get("version").and_then(Value::as_str).unwrap_or("");
+    let text = text.strip_prefix('v').unwrap_or(text);
+    // Semantic versioning: `-` starts a pre-release (before the release), `+` build metadata (ignored).
+    let (release, pre_release) = match text.find(['-', '+']) {
+        Some(at) => (&text[..at], text[at..].starts_with('-')),
+        None => (text, false),
+    };
+    let mut parts = release.split('.').map(|p| p.parse::<u32>());
     match (parts.next(), parts.next(), parts.next()) {
+        (Some(Ok(major)), Some(Ok(minor)), Some(Ok(patch))) if pre_release => {
+            (major, minor, patch) > OLLAMA_LOGPROBS_SINCE
+        }
         (Some(Ok(major)), Some(Ok(minor)), Some(Ok(patch))) => {
             (major, minor, patch) >= OLLAMA_LOGPROBS_SINCE
         }
@@ -324,7 +326,12 @@ mod tests {
             ("0.13.0", true),
             ("1.0.0", true),
             ("v0.12.11", true),
-            ("0.12.11-rc1", true),
+            ("0.12.11+cuda", true),
+            ("0.12.12-rc1", true),
+            // A pre-release comes before its release.
+            ("0.12.11-rc1", false),
+            ("0.12.11-rc1+cuda", false),
+            ("0.12.10+0.12.11", false),
             ("0.12.10", false),
             ("0.11.99", false),
             ("0.0.0", false),
@@ -332,14 +339,20 @@ mod tests {
             ("dev", false),
             ("", false),
         ] {
+            let reply = json!({ "version": version });
             assert_eq!(
-                ollama_gives_logprobs(Some(&json!({ "version": version }))),
+                gives_logprobs(ServerKind::Ollama, Some(&reply)),
                 gives,
                 "{version}"
             );
         }
-        assert!(!ollama_gives_logprobs(Some(&json!({"version": 12}))));
-        assert!(!ollama_gives_logprobs(None));
-        assert!(ServerKind::ALL.iter().all(|k| k.gives_logprobs()));
+        assert!(!gives_logprobs(
+            ServerKind::Ollama,
+            Some(&json!({"version": 12}))
+        ));
+        // Nothing read: a configured kind is taken to be recent; the version matters for Ollama only.
+        assert!(ServerKind::ALL.iter().all(|&k| gives_logprobs(k, None)));
+        let old = json!({"version": "0.12.10"});
+        assert!(gives_logprobs(ServerKind::LlamaServer, Some(&old)));
     }
 }

@@ -109,8 +109,8 @@ async fn connect_detects_first_and_the_capabilities_never_change() {
     assert_eq!(vlm.capabilities(), connected);
     assert_eq!(server.get_hits(), probes, "detected once, at connect");
 
-    // Ollama before 0.12.11 gives none: refused up front, with the reason.
-    for version in ["0.12.10", "0.0.0"] {
+    // Ollama before 0.12.11 (a pre-release of it too) gives none: refused up front, with the reason.
+    for version in ["0.12.10", "0.12.11-rc1", "0.0.0"] {
         let old = letter_server().await;
         old.imitate_ollama(version);
         let vlm = bounded(builder(&old).connect()).await.unwrap();
