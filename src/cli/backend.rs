@@ -17,10 +17,6 @@ pub fn sidecar(image: &Path) -> PathBuf {
     image.with_extension("annotation.json")
 }
 
-/// The context size llama-cpp and candle get without `--ctx`.
-#[cfg(any(feature = "llama-cpp", feature = "candle"))]
-const DEFAULT_CTX: u32 = 4096;
-
 /// The backends compiled into this binary, in the order `--help` and errors list them.
 pub const COMPILED_IN: &[&str] = &[
     #[cfg(feature = "mock")]
@@ -330,7 +326,7 @@ mod llama_cpp {
     use ambres::llama_cpp::LlamaCppBuilder;
     use ambres::model::Vlm;
 
-    use super::{BackendArgs, CliError, DEFAULT_CTX};
+    use super::{BackendArgs, CliError};
 
     /// A GGUF model (and projector) loaded with llama.cpp, in core's guided-decoding loop.
     pub fn build(args: &BackendArgs) -> Result<Arc<dyn Vlm>, CliError> {
@@ -339,8 +335,11 @@ mod llama_cpp {
                 "the llama-cpp backend needs --model FILE.gguf (and --mmproj FILE.gguf for images)",
             ))
         })?;
-        let mut builder =
-            LlamaCppBuilder::new(model).with_context_size(args.ctx.unwrap_or(DEFAULT_CTX));
+        // Without --ctx the builder's default (DEFAULT_CONTEXT_SIZE) is the context.
+        let mut builder = LlamaCppBuilder::new(model);
+        if let Some(ctx) = args.ctx {
+            builder = builder.with_context_size(ctx);
+        }
         if let Some(mmproj) = &args.mmproj {
             builder = builder.with_mmproj(mmproj);
         }
@@ -362,7 +361,7 @@ mod candle {
     use ambres::candle::{CandleBuilder, LlavaBuilder};
     use ambres::model::Vlm;
 
-    use super::{BackendArgs, CliError, DEFAULT_CTX};
+    use super::{BackendArgs, CliError};
 
     /// A GGUF text model, or a LLaVA-1.5 llava-hf folder (`--model DIR`), loaded with candle, in core's
     /// guided-decoding loop.
@@ -387,8 +386,11 @@ mod candle {
             let model = builder.build().map_err(CliError::refused)?;
             return Ok(Arc::new(model.into_vlm()));
         }
-        let mut builder =
-            CandleBuilder::new(model).with_context_size(args.ctx.unwrap_or(DEFAULT_CTX) as usize);
+        // Without --ctx the builder's default (DEFAULT_CONTEXT_SIZE) is the context.
+        let mut builder = CandleBuilder::new(model);
+        if let Some(ctx) = args.ctx {
+            builder = builder.with_context_size(ctx as usize);
+        }
         if let Some(tokenizer) = &args.tokenizer {
             builder = builder.with_tokenizer(tokenizer);
         }
