@@ -733,14 +733,7 @@ pub(crate) fn build(pattern: &str, limits: DfaLimits, how: Determinize) -> Resul
 mod tests {
     use super::*;
 
-    fn limits() -> DfaLimits {
-        DfaLimits {
-            nfa_bytes: 1 << 24,
-            determinize_bytes: 1 << 26,
-            dfa_bytes: 1 << 26,
-            dfa_states: 100_000,
-        }
-    }
+    use crate::decoding::dfa::test_limits as limits;
 
     /// Derivative, lazy NFA and complete automata of `pattern`.
     fn all(pattern: &str) -> [Automaton; 3] {

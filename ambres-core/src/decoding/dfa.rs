@@ -483,18 +483,22 @@ impl ByteDfa {
     }
 }
 
+/// The limits the automata's unit tests build under (`dfa.rs`, `automaton.rs`).
+#[cfg(test)]
+pub(crate) fn test_limits() -> DfaLimits {
+    DfaLimits {
+        nfa_bytes: 1 << 24,
+        determinize_bytes: 1 << 26,
+        dfa_bytes: 1 << 26,
+        dfa_states: 100_000,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn limits() -> DfaLimits {
-        DfaLimits {
-            nfa_bytes: 1 << 24,
-            determinize_bytes: 1 << 26,
-            dfa_bytes: 1 << 26,
-            dfa_states: 100_000,
-        }
-    }
+    use super::test_limits as limits;
 
     fn accepts(dfa: &ByteDfa, text: &[u8]) -> bool {
         let state = dfa.walk(dfa.start(), text);
