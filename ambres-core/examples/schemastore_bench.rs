@@ -9,7 +9,7 @@
 //! on a visited one, the index memory after the walks, and the three compile-time blow-ups of issue 14.
 //!
 //! Run: `cargo run --release -p ambres-bench --example schemastore_bench` (`-- --stride N` for one schema
-//! in N, `-- --blow-ups` for the blow-ups alone). Needs `bash scripts/fixtures.sh` (tokenizer, converted instances) and the corpus at
+//! in N, `-- --blow-ups` for the blow-ups alone, `-- --refusals` for schema → regex alone with each refusal's error). Needs `bash scripts/fixtures.sh` (tokenizer, converted instances) and the corpus at
 //! `../shared/schemastore`; llguidance comes from `$AMBRES_CACHE/llguidance-venv` (`python3 -m venv` it and
 //! `pip install llguidance`), skipped when absent. Labels are the `jsonschema` crate's.
 
@@ -106,6 +106,9 @@ fn main() -> BoxResult<()> {
     if args.iter().any(|a| a == "--blow-ups") {
         blow_ups(&vocabulary, &options);
         return Ok(());
+    }
+    if args.iter().any(|a| a == "--refusals") {
+        return refusals(&corpus, stride, &options);
     }
     println!(
         "SchemaStore corpus, Qwen3 vocabulary ({} tokens), one schema in {stride}",
@@ -294,6 +297,34 @@ fn main() -> BoxResult<()> {
 
     println!();
     blow_ups(&vocabulary, &options);
+    Ok(())
+}
+
+/// Schema → regex only (no index, no instances): each refused schema with its error, then the refusals by
+/// reason. Seconds for the whole corpus; the index-time limits (`max_dfa_states`, …) are not reached here.
+fn refusals(corpus: &Corpus, stride: usize, options: &CompileOptions) -> BoxResult<()> {
+    let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
+    let (mut schemas, mut compiled) = (0usize, 0usize);
+    for name in corpus.names().into_iter().step_by(stride) {
+        let Ok(case) = corpus.case(&name) else {
+            continue;
+        };
+        schemas += 1;
+        let case_options = schemastore::options_for(&case, options);
+        match constraint_to_regex(&Constraint::JsonSchema(case.schema.clone()), &case_options) {
+            Ok(_) => compiled += 1,
+            Err(error) => {
+                println!("{name}: {error}");
+                *reasons.entry(schemastore::refusal(&error)).or_default() += 1;
+            }
+        }
+    }
+    println!("schema → regex: {compiled} of {schemas} schemas compile; refusals by reason:");
+    let mut by_count: Vec<_> = reasons.into_iter().collect();
+    by_count.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+    for (reason, n) in by_count {
+        println!("  {n:4} {reason}");
+    }
     Ok(())
 }
 

@@ -8,7 +8,8 @@ use serde_json::Value;
 
 use super::keywords::unsupported;
 use super::literal;
-use super::normalize::{Norm, SRef, TypeSet};
+use super::literal::json_eq;
+use super::normalize::{Bound, Branch, Norm, SRef, TypeSet};
 use super::resolve::Document;
 use super::strings::{self, CHAR};
 use super::{SchemaOptions, formats, numbers, pattern};
@@ -156,6 +157,7 @@ impl<'a> Compiler<'a> {
             resource: root,
             chain: Rc::new(Vec::new()),
             level_start: 0,
+            negated: false,
         };
         match self.compile_conj(&[sref])? {
             Some(re) => self.sized(re),
@@ -215,8 +217,15 @@ impl<'a> Compiler<'a> {
         if let Some(group) = norm.any_of.pop() {
             let mut alts = self.alternation();
             for branch in &group {
-                let b = self.normalize(branch)?;
-                if let Some(re) = self.compile_norm(norm.clone().merge(b))? {
+                let b = match branch {
+                    Branch::Schema(r) => self.normalize(r)?,
+                    Branch::Norm(b) => Norm::clone(b),
+                };
+                let merged = norm.clone().merge(b);
+                if self.plainly_empty(&merged)? {
+                    continue;
+                }
+                if let Some(re) = self.compile_norm(merged)? {
                     alts.push(re)?;
                 }
             }
@@ -248,6 +257,34 @@ impl<'a> Compiler<'a> {
         Ok(alts.finish())
     }
 
+    /// Whether `norm` plainly has no valid value: no type, every listed value excluded, or a required
+    /// property with none. Checked before the remaining `anyOf` groups are expanded, so that branches
+    /// contradicting each other (`if`s over one discriminator) are cut at once instead of multiplied.
+    #[inline(never)]
+    fn plainly_empty(&mut self, norm: &Norm<'a>) -> Result<bool> {
+        let no_value = |n: &Norm<'a>| {
+            n.effective_types().is_empty()
+                || n.values
+                    .as_ref()
+                    .is_some_and(|v| v.iter().all(|x| n.excluded.iter().any(|y| json_eq(x, y))))
+        };
+        if no_value(norm) {
+            return Ok(true);
+        }
+        if norm.effective_types() != TypeSet::OBJECT || norm.any_of.is_empty() {
+            return Ok(false);
+        }
+        for name in &norm.required {
+            if let Some((_, conj)) = norm.props.iter().find(|(n, _)| n == name)
+                && conj.len() > 1
+                && no_value(&self.normalize_conj(conj)?)
+            {
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
     /// Values of one type `t` (for numbers: `integer` alone when `types` has no fractions).
     fn compile_type(
         &mut self,
@@ -255,6 +292,9 @@ impl<'a> Compiler<'a> {
         types: TypeSet,
         t: TypeSet,
     ) -> Result<Option<String>> {
+        if norm.excluded.iter().any(|v| TypeSet::of(v).intersects(t)) {
+            return self.compile_excluding(norm, types, t);
+        }
         Ok(match t {
             TypeSet::NULL => Some("null".to_string()),
             TypeSet::BOOLEAN => Some("(?:true|false)".to_string()),
@@ -274,6 +314,80 @@ impl<'a> Compiler<'a> {
         })
     }
 
+    /// Values of type `t` other than the excluded ones of that type (complements of `enum`/`const`): exact
+    /// for `null`, booleans and numbers (the ranges between the excluded numbers, as exclusive bounds:
+    /// the narrowings of bounded numbers apply), strings with no other string keyword (strings without
+    /// escapes, a narrowing, so that they provably differ from the excluded ones); refused with `not` for
+    /// arrays, objects and constrained strings.
+    #[inline(never)]
+    fn compile_excluding(
+        &mut self,
+        norm: &Norm<'a>,
+        types: TypeSet,
+        t: TypeSet,
+    ) -> Result<Option<String>> {
+        let excluded = |v: &Value| norm.excluded.iter().any(|x| json_eq(x, v));
+        let forbid = self.options.forbid_unlisted_properties;
+        match t {
+            TypeSet::NULL => Ok((!excluded(&Value::Null)).then(|| "null".to_string())),
+            TypeSet::BOOLEAN => {
+                let left: Vec<&str> = [(true, "true"), (false, "false")]
+                    .into_iter()
+                    .filter(|(b, _)| !excluded(&Value::Bool(*b)))
+                    .map(|(_, text)| text)
+                    .collect();
+                Ok(match left.as_slice() {
+                    [] => None,
+                    [one] => Some(one.to_string()),
+                    _ => Some("(?:true|false)".to_string()),
+                })
+            }
+            TypeSet::STRING if !norm.constrains(TypeSet::STRING, forbid) => {
+                let names: Vec<&str> = norm.excluded.iter().filter_map(|v| v.as_str()).collect();
+                Ok(Some(strings::key_not_in(&names)))
+            }
+            TypeSet::NUMBER => {
+                let mut cuts: Vec<&'a serde_json::Number> = Vec::new();
+                for v in &norm.excluded {
+                    if let Value::Number(k) = v
+                        && !cuts
+                            .iter()
+                            .any(|c| json_eq(v, &Value::Number((*c).clone())))
+                    {
+                        cuts.push(k);
+                    }
+                }
+                let key = |n: &serde_json::Number| n.as_f64().unwrap_or(f64::NAN);
+                cuts.sort_by(|a, b| key(a).total_cmp(&key(b)));
+                let bound = |value, keyword| Bound {
+                    value,
+                    exclusive: true,
+                    keyword,
+                    pointer: norm.excluded_at.clone(),
+                };
+                // The open ranges between consecutive excluded numbers.
+                let mut alts = self.alternation();
+                for i in 0..=cuts.len() {
+                    let mut part = Norm {
+                        excluded: Vec::new(),
+                        ..norm.clone()
+                    };
+                    if i > 0 {
+                        part.lower.push(bound(cuts[i - 1], "exclusiveMinimum"));
+                    }
+                    if let Some(&cut) = cuts.get(i) {
+                        part.upper.push(bound(cut, "exclusiveMaximum"));
+                    }
+                    if let Some(re) = self.compile_type(&part, types, t)? {
+                        alts.push(re)?;
+                    }
+                }
+                Ok(alts.finish())
+            }
+            _ => Err(unsupported("not", &norm.excluded_at)),
+        }
+    }
+
     /// `enum`/`const`: the listed values that pass the other keywords.
     fn compile_values(
         &mut self,
@@ -289,7 +403,9 @@ impl<'a> Compiler<'a> {
         let mut done: HashSet<String> = HashSet::new();
         self.tick()?;
         for &value in values {
-            if !done.insert(literal::canonical_key(value)) {
+            if !done.insert(literal::canonical_key(value))
+                || norm.excluded.iter().any(|x| json_eq(x, value))
+            {
                 continue;
             }
             let own = TypeSet::of(value);
@@ -310,7 +426,12 @@ impl<'a> Compiler<'a> {
                 let position = match checkers.iter().position(|(c, _)| *c == t) {
                     Some(p) => p,
                     None => {
-                        let checker = match self.compile_type(norm, types, t)? {
+                        // Excluded values are filtered above, not by the checker.
+                        let plain = Norm {
+                            excluded: Vec::new(),
+                            ..norm.clone()
+                        };
+                        let checker = match self.compile_type(&plain, types, t)? {
                             Some(re) => Some(Regex::new(&format!("^(?:{re})$")).map_err(|e| {
                                 Error::InvalidRegex {
                                     reason: e.to_string(),

@@ -8,9 +8,13 @@ use super::normalize::{Conj, Norm, TypeSet};
 use super::pattern;
 use super::strings;
 
-/// Most distinct elements a `uniqueItems` array may draw from (its regex lists every sequence of distinct
-/// elements: 326 for 5).
-const MAX_UNIQUE_DOMAIN: usize = 5;
+/// Most sequences of distinct elements (counting every prefix, the empty one too) a `uniqueItems` array's
+/// regex may list: 1,957 for a domain of 6 without `maxItems`, 13,700 for 7 (refused); 8 values with
+/// `maxItems: 3`: 401.
+const MAX_UNIQUE_SEQUENCES: u64 = 2000;
+
+/// Most distinct elements a `uniqueItems` array may draw from (one bit each in the regex builder).
+const MAX_UNIQUE_DOMAIN: usize = 32;
 
 /// The largest `minContains` compiled (its regex holds that many copies of the element).
 const MAX_MIN_CONTAINS: u64 = 8;
@@ -452,7 +456,8 @@ impl<'a> Compiler<'a> {
     /// `uniqueItems` over a small finite element domain: every sequence of distinct elements with a length
     /// in `[minItems, maxItems]`, as a trie (one branch per element not used yet). The domain is the
     /// `enum`/`const` values of `items` (or `boolean`/`null` alone), each written as its literal; at most
-    /// [`MAX_UNIQUE_DOMAIN`] of them. Anything else is refused with `uniqueItems`.
+    /// [`MAX_UNIQUE_DOMAIN`] of them, and at most [`MAX_UNIQUE_SEQUENCES`] sequences up to `maxItems`.
+    /// Anything else is refused with `uniqueItems`.
     fn compile_unique(&mut self, norm: &Norm<'a>, pointer: &str) -> Result<Option<String>> {
         let refuse = || unsupported("uniqueItems", pointer);
         if !norm.prefix.is_empty() {
@@ -511,6 +516,15 @@ impl<'a> Compiler<'a> {
         let max = norm.max_items.map_or(d, |m| m.min(d));
         if min > max {
             return Ok(None);
+        }
+        // The sequences of each length k ≤ max: d·(d-1)·…·(d-k+1).
+        let (mut sequences, mut of_length) = (0u64, 1u64);
+        for k in 0..=max {
+            sequences = sequences.saturating_add(of_length);
+            of_length = of_length.saturating_mul(d - k);
+        }
+        if sequences > MAX_UNIQUE_SEQUENCES {
+            return Err(refuse());
         }
         let ws = self.ws.clone();
         let sep = format!("{ws},{ws}");

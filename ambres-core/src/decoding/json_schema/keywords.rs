@@ -36,9 +36,6 @@ const ANNOTATIONS: &[&str] = &[
 /// that the compiler does not enforce (except in the no-op forms [`classify`] lets through): refused even
 /// when unknown keywords are ignored.
 const UNSUPPORTED: &[&str] = &[
-    "if",
-    "then",
-    "else",
     "propertyNames",
     "dependentRequired",
     "dependentSchemas",
@@ -110,6 +107,8 @@ pub(super) fn classify(
         "additionalItems" => Ignored,
         "then" | "else" if !schema.contains_key("if") => Ignored,
         "if" if !schema.contains_key("then") && !schema.contains_key("else") => Ignored,
+        // Compiled where the complement of `if` is decidable (the normalizer refuses the others).
+        "if" | "then" | "else" => Supported,
         "unevaluatedItems" | "unevaluatedProperties" | "propertyNames"
             if is_trivially_true(value) =>
         {
@@ -279,12 +278,9 @@ mod tests {
         let with_if = json!({"if": {}, "then": {}}).as_object().unwrap().clone();
         assert_eq!(
             classify(&with_if, "then", &json!({})),
-            KeywordKind::Unsupported
+            KeywordKind::Supported
         );
-        assert_eq!(
-            classify(&with_if, "if", &json!({})),
-            KeywordKind::Unsupported
-        );
+        assert_eq!(classify(&with_if, "if", &json!({})), KeywordKind::Supported);
     }
 
     #[test]

@@ -14,7 +14,8 @@
 //! | `properties`, `required` | keys in `properties` order; optional ones may be absent; required keys missing from `properties` follow them |
 //! | `additionalProperties` | `false`: only listed keys; `true` or a schema: any number of extra keys *after* the listed ones, each a string without escapes that differs from every listed name |
 //! | `patternProperties` | a narrowing: a listed or required name that matches a key pattern must also satisfy its schema (a name that is not plain printable ASCII, where ECMA-262 and Unicode readings may differ, is taken to match every pattern); an extra key's value must satisfy every pattern's schema and `additionalProperties`, or, for a key matching a pattern that no listed name matches, every pattern's schema alone; refused when merged (`allOf`, `$ref`) with another schema's `properties` or `additionalProperties`, and for patterns `pattern` refuses |
-//! | `not` | where decidable: `true`, `false`, `{}`, `type` alone (the other types; without `integer`, numbers are left out: a narrowing), `required` of one name alone (an object without that key), `anyOf` of those (each negated); otherwise refused |
+//! | `not` | where decidable, the complement of its schema's keywords, one alternative per keyword: other types (without `integer`, numbers with a fraction are left out: a narrowing), `enum`/`const` (the values excluded, see below), `minLength`/`maxLength`, `minimum`/`maximum`/`exclusive*` (flipped), `properties` (the key present with a value failing its schema, complemented in turn), `required` (a key absent), `anyOf`/`oneOf`/`allOf` of those; refused with `pattern`, `format`, `multipleOf`, array keywords, `additionalProperties`, `patternProperties`, `min`/`maxProperties`, or a `$ref` cut by the recursion limit |
+//! | `if`, `then`, `else` | exact: `then` or not `if` (without `else`); `if` or `else` (without `then`: no complement needed); (`if` and `then`) or (not `if` and `else`); not `if` as for `not`, refused with `if` where that is not decidable |
 //! | `contains`, `minContains` | exact: at least `minContains` (default 1, at most 8) elements satisfy `contains` (and `items`); `minContains: 0` is no constraint; refused with `maxContains`, two merged `contains`, or beside `prefixItems`, `uniqueItems`, `maxItems` or a `minItems` above `minContains` |
 //! | `items`, `prefixItems`, `minItems`, `maxItems` | exact element counts; draft-07's array `items` with `additionalItems` is `prefixItems` with `items` |
 //! | `enum`, `const` | the values, written compactly (integral numbers as integers); values other keywords reject are dropped |
@@ -23,10 +24,10 @@
 //! | `minLength`, `maxLength` | counted in characters; an escape sequence is one character |
 //! | `format` | `date`, `time`, `date-time`, `uuid`, `email` enforced (see below); any other format is an annotation (2020-12's default), refused with [`SchemaOptions::strict_formats`] |
 //! | `anyOf` | alternation (distributed over sibling keywords) |
-//! | `oneOf` | as `anyOf`, only when the branches are provably disjoint (types, constant values, a required discriminator property with constant values, or a key one object branch requires and the other, with `additionalProperties: false`, does not allow); otherwise refused |
+//! | `oneOf` | as `anyOf`, only when the branches are provably disjoint, each taken with the rest of the schema object holding the `oneOf` (its `type`, `properties`, `required`, …): no type in common, or only objects in common and a proof about objects; constant values (or values one branch excludes); a required discriminator property with constant (or excluded) values; a key one branch requires and the other does not allow (`additionalProperties: false`) or forbids (`properties: {k: false}`, `not: {required: [k]}`); otherwise refused |
 //! | `minProperties`, `maxProperties` | the members counted in the regex (one alternative per count), see below for extra keys |
 //! | `multipleOf` | integral divisors over a range of at most 4096 multiples (listed), or unbounded (above: or with a lower bound that admits only the non-negative multiples) when the divisor divides 10⁴ (the last digits decide); `1`; for integers `1/j` (every integer); for numbers `10^-k` (k ≤ 6): fraction digits at most k; others refused (see below) |
-//! | `uniqueItems` | over an item domain of at most 5 `enum`/`const` values (or `boolean`/`null`): every sequence of distinct elements; trivially with `maxItems` ≤ 1; otherwise refused |
+//! | `uniqueItems` | over an item domain of `enum`/`const` values (or `boolean`/`null`): every sequence of distinct elements, at most 2,000 of them counting prefixes (6 values, or 8 with `maxItems: 3`); trivially with `maxItems` ≤ 1; otherwise refused |
 //! | `allOf` | merged into one schema (properties, items, bounds, …), never concatenated |
 //! | `minimum`, `maximum`, `exclusiveMinimum`, `exclusiveMaximum` | exact for integers (bounded or half-bounded); for `number`, bounds with at most 6 fraction digits (see below); draft-04's boolean `exclusiveMinimum`/`exclusiveMaximum` |
 //!
@@ -39,7 +40,7 @@
 //! `dependentRequired`, `dependentSchemas`, `dependencies`. Keywords of no JSON Schema vocabulary (`x-…`,
 //! `markdownDescription`, `self`, `links`, …) are annotations too, as the specification says, unless
 //! [`SchemaOptions::strict_keywords`] asks to refuse them. The vocabulary keywords that change validity and
-//! are not compiled (`not` beyond the decidable forms above, `if`/`then`/`else`, `contains` beyond the forms above, `propertyNames`, `dependentRequired`, `dependentSchemas`,
+//! are not compiled (`not` and `if` beyond the decidable forms above, `contains` beyond the forms above, `propertyNames`, `dependentRequired`, `dependentSchemas`,
 //! `dependencies`, `unevaluated*`, `$dynamicRef`, `$recursiveRef`, and a `$ref` to a document nobody
 //! registered) are refused with [`Error::UnsupportedSchemaKeyword`], naming the keyword and the JSON pointer
 //! of the schema object holding it.
@@ -58,6 +59,10 @@
 //!   alphabetic.
 //! - Extra object keys (`additionalProperties` true or a schema) use no escapes, so that they provably
 //!   differ from the listed names. Two extra keys may repeat each other; both values satisfy the schema.
+//! - Excluded values (`not` or a failing `if` of `enum`/`const`) are exact for `null`, booleans and
+//!   numbers (the ranges between them, so the bounded-number narrowing above applies); strings differing
+//!   from excluded ones are written without escapes, and only where no other string keyword applies
+//!   (else refused with `not`); excluded arrays and objects are refused.
 //! - `minProperties` counts at most one extra key (two of them may repeat each other), so an object that
 //!   reaches its minimum only with two or more extra keys is refused; `maxProperties` counts every one.
 //! - `multipleOf` values are written as integers for integral divisors (`4.0` is refused), with at most 18

@@ -98,6 +98,9 @@ pub(super) struct SRef<'a> {
     /// Where in `chain` the current structural level starts: a target found again after this index is a
     /// cycle that produces no JSON, before it a recursion.
     pub level_start: usize,
+    /// The values this subschema rejects (its complement, see [`Compiler::complement`]), not those it
+    /// accepts: a property value an `if`'s complement requires to fail the property's schema.
+    pub negated: bool,
 }
 
 impl<'a> SRef<'a> {
@@ -109,6 +112,7 @@ impl<'a> SRef<'a> {
             resource: Rc::clone(&self.resource),
             chain: Rc::clone(&self.chain),
             level_start: self.level_start,
+            negated: false,
         }
     }
 
@@ -120,8 +124,25 @@ impl<'a> SRef<'a> {
             resource: Rc::clone(&self.resource),
             chain: Rc::clone(&self.chain),
             level_start: self.chain.len(),
+            negated: false,
         }
     }
+
+    /// The complement of this subschema (the values it rejects).
+    pub fn negate(&self) -> SRef<'a> {
+        SRef {
+            negated: !self.negated,
+            ..self.clone()
+        }
+    }
+}
+
+/// One branch of an `anyOf`/`oneOf` group: a subschema normalised when the group is compiled, or a
+/// schema built by the normaliser (the branches of a complement, of `if`/`then`/`else`).
+#[derive(Clone, Debug)]
+pub(super) enum Branch<'a> {
+    Schema(SRef<'a>),
+    Norm(Box<Norm<'a>>),
 }
 
 /// A numeric bound keyword.
@@ -169,6 +190,10 @@ pub(super) struct Norm<'a> {
     pub types: TypeSet,
     /// From `enum`/`const`: the only values allowed (still subject to the other keywords).
     pub values: Option<Vec<&'a Value>>,
+    /// From the complement of `enum`/`const` (`not`, `if`): values not allowed.
+    pub excluded: Vec<&'a Value>,
+    /// The pointer of the schema whose `not` or `if` excluded them (for refusals).
+    pub excluded_at: String,
     pub min_length: u64,
     pub max_length: Option<u64>,
     /// `(pattern, pointer of its schema)`.
@@ -199,8 +224,9 @@ pub(super) struct Norm<'a> {
     pub additional: Option<Conj<'a>>,
     /// `patternProperties`, when present (boxed: a `Norm` sits on the stack at every nesting level).
     pub pattern_props: Option<Box<PatternProps<'a>>>,
-    /// Groups of `anyOf`/`oneOf` branches; one branch of each must hold.
-    pub any_of: Vec<Vec<SRef<'a>>>,
+    /// Groups of `anyOf`/`oneOf` branches (and of complements and `if`/`then`/`else`); one branch of each
+    /// must hold.
+    pub any_of: Vec<Vec<Branch<'a>>>,
     /// A `$ref` was cut off at the recursion limit.
     pub pruned: bool,
     /// Types a narrowing left out of `types` although the schema allows values of them (`not` of a type
@@ -216,6 +242,8 @@ impl<'a> Norm<'a> {
         Norm {
             types: TypeSet::ALL,
             values: None,
+            excluded: Vec::new(),
+            excluded_at: String::new(),
             min_length: 0,
             max_length: None,
             patterns: Vec::new(),
@@ -311,6 +339,7 @@ impl<'a> Norm<'a> {
     pub fn is_unconstrained(&self, forbid_unlisted: bool) -> bool {
         self.types == TypeSet::ALL
             && self.values.is_none()
+            && self.excluded.is_empty()
             && self.any_of.is_empty()
             && ![
                 TypeSet::STRING,
@@ -433,9 +462,18 @@ impl<'a> Norm<'a> {
         multiple_of.extend(other.multiple_of);
         let mut any_of = self.any_of;
         any_of.extend(other.any_of);
+        let excluded_at = if self.excluded.is_empty() {
+            other.excluded_at
+        } else {
+            self.excluded_at
+        };
+        let mut excluded = self.excluded;
+        excluded.extend(other.excluded);
         Norm {
             types: self.types.and(other.types),
             values,
+            excluded,
+            excluded_at,
             min_length: self.min_length.max(other.min_length),
             max_length: min_option(self.max_length, other.max_length),
             patterns,
@@ -526,12 +564,45 @@ fn min_option(a: Option<u64>, b: Option<u64>) -> Option<u64> {
     }
 }
 
+/// The schema that holds where one of `branches` does (`false` for none).
+pub(super) fn disjunction<'a>(mut branches: Vec<Norm<'a>>) -> Norm<'a> {
+    match branches.len() {
+        0 => Norm::none(),
+        1 => branches.pop().unwrap_or_else(Norm::none),
+        _ => Norm {
+            any_of: vec![
+                branches
+                    .into_iter()
+                    .map(|b| Branch::Norm(Box::new(b)))
+                    .collect(),
+            ],
+            ..Norm::any()
+        },
+    }
+}
+
+impl<'a> Bound<'a> {
+    /// The bound that holds exactly where this one fails (`minimum: 3` → `exclusiveMaximum: 3`).
+    fn flipped(&self) -> Bound<'a> {
+        let keyword = match (self.keyword.ends_with("inimum"), self.exclusive) {
+            (true, false) => "exclusiveMaximum",
+            (true, true) => "maximum",
+            (false, false) => "exclusiveMinimum",
+            (false, true) => "minimum",
+        };
+        Bound {
+            value: self.value,
+            exclusive: !self.exclusive,
+            keyword,
+            pointer: self.pointer.clone(),
+        }
+    }
+}
+
 impl<'a> Compiler<'a> {
-    /// The schema `not: value` (at pointer `at`, in schema `s`), where it is decidable here: `true`/`false`,
-    /// `{}` (only annotations), `type` alone (the other types; without `integer`, numbers are left out, a
-    /// narrowing), `required` of one name alone (an object
-    /// without that key), and `anyOf` of such schemas (each negated, all of them). Anything else is
-    /// refused with `not` at `s`. Out of line: normalizing recurses once per nesting level.
+    /// Pushes the schema `not: value` (at pointer `at`, in schema `s`): the complement of `value`'s normal
+    /// form where [`Compiler::complement`] decides it, else refused with `not` at `s`. Out of line:
+    /// normalizing recurses once per nesting level.
     #[inline(never)]
     fn push_negation(
         &mut self,
@@ -540,8 +611,12 @@ impl<'a> Compiler<'a> {
         at: String,
         applied: &mut Vec<Norm<'a>>,
     ) -> Result<()> {
-        let negated = self.negation(s, value, at)?;
-        applied.push(negated);
+        let inner = s.same_level(value, at);
+        let norm = self.normalize(&inner)?;
+        let branches = self
+            .complement(&inner, norm)?
+            .ok_or_else(|| unsupported("not", &s.pointer))?;
+        applied.push(disjunction(branches));
         Ok(())
     }
 
@@ -554,73 +629,185 @@ impl<'a> Compiler<'a> {
         Ok(())
     }
 
-    /// See [`Compiler::push_negation`].
-    fn negation(&mut self, s: &SRef<'a>, value: &'a Value, at: String) -> Result<Norm<'a>> {
-        let refuse = || unsupported("not", &s.pointer);
-        let map = match value {
-            Value::Bool(true) => return Ok(Norm::none()),
-            Value::Bool(false) => return Ok(Norm::any()),
-            Value::Object(map) => map,
-            _ => return Err(invalid(&at, "a schema must be an object or a boolean")),
+    /// Pushes `if: value` of schema `s` (whose keywords are `map`) with its `then` and `else`: `then` or
+    /// not `if` (without `else`), `if` or `else` (without `then`), else (`if` and `then`) or (not `if` and
+    /// `else`), each exact; the complement of `if` is [`Compiler::complement`]'s, and where it is not
+    /// decidable the schema is refused with `if` at `s`. Out of line: see [`Compiler::push_negation`].
+    #[inline(never)]
+    fn push_condition(
+        &mut self,
+        s: &SRef<'a>,
+        map: &'a serde_json::Map<String, Value>,
+        value: &'a Value,
+        applied: &mut Vec<Norm<'a>>,
+    ) -> Result<()> {
+        let branch = |key: &str| {
+            map.get(key)
+                .map(|v| s.same_level(v, push_pointer(&s.pointer, key)))
         };
-        let strict = self.options.strict_keywords;
-        let keys: Vec<&str> = map
-            .iter()
-            .filter(|(k, v)| classify(map, k, v, strict) != KeywordKind::Ignored)
-            .map(|(k, _)| k.as_str())
-            .collect();
-        let inner = |key: &str| push_pointer(&at, key);
-        match keys.as_slice() {
-            [] => Ok(Norm::none()),
-            ["type"] => {
-                let mut types = parse_type(&map["type"], &inner("type"))?.complement();
-                let mut widened = TypeSet::EMPTY;
-                // Numbers with a fraction but no integers: the number regexes cannot tell them apart, so
-                // numbers are left out (a narrowing, recorded in `widened` for the disjointness proofs).
-                if types.intersects(TypeSet::FRACTION) && !types.intersects(TypeSet::INTEGER) {
-                    widened = TypeSet::FRACTION;
-                    types = types.and(TypeSet::FRACTION.complement());
+        let (then, otherwise) = (branch("then"), branch("else"));
+        let condition = s.same_level(value, push_pointer(&s.pointer, "if"));
+        let holds = self.normalize(&condition)?;
+        let refuse = || unsupported("if", &s.pointer);
+        let branches = match (then, otherwise) {
+            (None, None) => return Ok(()),
+            (None, Some(otherwise)) => vec![holds, self.normalize(&otherwise)?],
+            (Some(then), otherwise) => {
+                let then = self.normalize(&then)?;
+                let otherwise = match otherwise {
+                    Some(o) => Some(self.normalize(&o)?),
+                    None => None,
+                };
+                let fails = self
+                    .complement(&condition, holds.clone())?
+                    .ok_or_else(refuse)?;
+                // With `if` kept in the `then` branch, branches over one discriminator contradict each
+                // other and are pruned when compiled (`then` alone would multiply them).
+                let mut out = vec![holds.merge(then)];
+                for f in fails {
+                    out.push(match &otherwise {
+                        Some(o) => f.merge(o.clone()),
+                        None => f,
+                    });
                 }
-                Ok(Norm {
-                    types,
-                    widened,
-                    ..Norm::any()
-                })
+                out
             }
-            ["required"] => {
-                let names = map["required"]
-                    .as_array()
-                    .ok_or_else(|| invalid(inner("required"), "expected an array"))?;
-                match names.as_slice() {
-                    // Every value has no required keys: `not` of it holds for none.
-                    [] => Ok(Norm::none()),
-                    [name] => {
-                        let name = name
-                            .as_str()
-                            .ok_or_else(|| invalid(inner("required"), "expected strings"))?;
-                        Ok(Norm {
-                            types: TypeSet::OBJECT,
-                            props: vec![(name, vec![s.child(&FALSE, inner("required"))])],
-                            ..Norm::any()
-                        })
-                    }
-                    _ => Err(refuse()),
-                }
-            }
-            ["anyOf"] => {
-                let mut out = Norm::any();
-                for (i, branch) in schema_array(&map["anyOf"], &inner("anyOf"))?
-                    .iter()
-                    .enumerate()
-                {
-                    let at = push_pointer(&inner("anyOf"), &i.to_string());
-                    let negated = self.negation(s, branch, at).map_err(|_| refuse())?;
-                    out = out.merge(negated);
-                }
-                Ok(out)
-            }
-            _ => Err(refuse()),
+        };
+        applied.push(disjunction(branches));
+        Ok(())
+    }
+
+    /// The complement of `norm`, the normal form of subschema `s`, as a disjunction of schemas (empty:
+    /// `norm` holds for every value), where it is decidable: types (without `integer`, numbers with a
+    /// fraction are left out, a narrowing recorded in `widened`), `enum`/`const` (the values excluded),
+    /// excluded values (those values), `minLength`/`maxLength`, numeric bounds (each flipped), `properties`
+    /// (an object where the property is present and fails its schema: that schema complemented in turn
+    /// when compiled), `required` (an object without the name), and `anyOf`/`oneOf` groups (every branch
+    /// complemented). `None` for any other keyword, and for a normal form that is itself a narrowing
+    /// (`widened`, a pruned `$ref`, `patternProperties`): its complement would be wider than the schema's.
+    pub(super) fn complement(
+        &mut self,
+        s: &SRef<'a>,
+        n: Norm<'a>,
+    ) -> Result<Option<Vec<Norm<'a>>>> {
+        self.tick()?;
+        if n.pruned
+            || !n.widened.is_empty()
+            || n.pattern_props.is_some()
+            || n.contains.is_some()
+            || !n.formats.is_empty()
+            || !n.patterns.is_empty()
+            || n.additional.is_some()
+            || !n.prefix.is_empty()
+            || n.items.is_some()
+            || n.min_items > 0
+            || n.max_items.is_some()
+            || n.unique_items.is_some()
+            || n.min_properties > 0
+            || n.max_properties.is_some()
+            || !n.multiple_of.is_empty()
+        {
+            return Ok(None);
         }
+        let mut out = Vec::new();
+        let mut types = n.types.complement();
+        let mut widened = TypeSet::EMPTY;
+        // Numbers with a fraction but no integers: the number regexes cannot tell them apart.
+        if types.intersects(TypeSet::FRACTION) && !types.intersects(TypeSet::INTEGER) {
+            widened = TypeSet::FRACTION;
+            types = types.and(TypeSet::FRACTION.complement());
+        }
+        if !types.is_empty() || !widened.is_empty() {
+            out.push(Norm {
+                types,
+                widened,
+                ..Norm::any()
+            });
+        }
+        if let Some(values) = &n.values {
+            out.push(Norm {
+                excluded: values.clone(),
+                excluded_at: s.pointer.clone(),
+                ..Norm::any()
+            });
+        }
+        if !n.excluded.is_empty() {
+            out.push(Norm {
+                values: Some(n.excluded.clone()),
+                ..Norm::any()
+            });
+        }
+        if n.min_length > 0 {
+            out.push(Norm {
+                types: TypeSet::STRING,
+                max_length: Some(n.min_length - 1),
+                ..Norm::any()
+            });
+        }
+        if let Some(max) = n.max_length {
+            out.push(Norm {
+                types: TypeSet::STRING,
+                min_length: max.saturating_add(1),
+                ..Norm::any()
+            });
+        }
+        for bound in &n.lower {
+            out.push(Norm {
+                types: TypeSet::NUMBER,
+                upper: vec![bound.flipped()],
+                ..Norm::any()
+            });
+        }
+        for bound in &n.upper {
+            out.push(Norm {
+                types: TypeSet::NUMBER,
+                lower: vec![bound.flipped()],
+                ..Norm::any()
+            });
+        }
+        for (name, conj) in &n.props {
+            for sub in conj {
+                out.push(Norm {
+                    types: TypeSet::OBJECT,
+                    required: vec![name],
+                    props: vec![(name, vec![sub.negate()])],
+                    ..Norm::any()
+                });
+            }
+        }
+        for name in &n.required {
+            out.push(Norm {
+                types: TypeSet::OBJECT,
+                props: vec![(
+                    name,
+                    vec![s.child(&FALSE, push_pointer(&s.pointer, "required"))],
+                )],
+                ..Norm::any()
+            });
+        }
+        for group in &n.any_of {
+            // Every branch fails: the conjunction of their complements.
+            let mut all = Norm::any();
+            let mut satisfiable = true;
+            for branch in group {
+                let (norm, at) = match branch {
+                    Branch::Schema(r) => (self.normalize(r)?, r),
+                    Branch::Norm(norm) => (Norm::clone(norm), s),
+                };
+                let Some(fails) = self.complement(at, norm)? else {
+                    return Ok(None);
+                };
+                if fails.is_empty() {
+                    satisfiable = false;
+                    break;
+                }
+                all = all.merge(disjunction(fails));
+            }
+            if satisfiable {
+                out.push(all);
+            }
+        }
+        Ok(Some(out))
     }
 
     /// Normalises a conjunction (empty: `true`).
@@ -634,7 +821,22 @@ impl<'a> Compiler<'a> {
 
     /// Normalises one schema: its keywords, `$ref` and `allOf` merged; `anyOf`/`oneOf` kept as groups.
     pub(super) fn normalize(&mut self, s: &SRef<'a>) -> Result<Norm<'a>> {
+        if s.negated {
+            return self.normalize_negated(s);
+        }
         self.nested(|this| this.normalize_here(s))
+    }
+
+    /// The complement of the negated `s` (refused with `not` at its schema where not decidable). Out of
+    /// line: see [`Compiler::push_negation`].
+    #[inline(never)]
+    fn normalize_negated(&mut self, s: &SRef<'a>) -> Result<Norm<'a>> {
+        let positive = s.negate();
+        let norm = self.normalize(&positive)?;
+        let fails = self
+            .complement(&positive, norm)?
+            .ok_or_else(|| unsupported("not", &positive.pointer))?;
+        Ok(disjunction(fails))
     }
 
     fn normalize_here(&mut self, s: &SRef<'a>) -> Result<Norm<'a>> {
@@ -666,6 +868,8 @@ impl<'a> Compiler<'a> {
         // branches are merged in at the end.
         let mut n = Norm::any();
         let mut applied: Vec<Norm<'a>> = Vec::new();
+        // Where this object's `oneOf` groups are in `n.any_of`.
+        let mut one_of: Vec<usize> = Vec::new();
         for (key, value) in map {
             if ref_only && key != "$ref" {
                 continue;
@@ -818,6 +1022,7 @@ impl<'a> Compiler<'a> {
                         resource: target.resource,
                         chain: Rc::new(chain),
                         level_start: s.level_start,
+                        negated: false,
                     };
                     self.push_normalized(&sub, &mut applied)?;
                 }
@@ -828,6 +1033,9 @@ impl<'a> Compiler<'a> {
                     }
                 }
                 "not" => self.push_negation(&s, value, at(key), &mut applied)?,
+                "if" => self.push_condition(&s, map, value, &mut applied)?,
+                // Read with `if` (ignored without it, see `classify`).
+                "then" | "else" => {}
                 "contains" => n.contains = Some(contains_of(&s, map, value, at(key))?),
                 "anyOf" | "oneOf" => {
                     let branches: Vec<SRef<'a>> = schema_array(value, &at(key))?
@@ -836,9 +1044,10 @@ impl<'a> Compiler<'a> {
                         .map(|(i, sub)| s.same_level(sub, push_pointer(&at(key), &i.to_string())))
                         .collect();
                     if key == "oneOf" {
-                        self.check_disjoint(&branches, &s.pointer)?;
+                        one_of.push(n.any_of.len());
                     }
-                    n.any_of.push(branches);
+                    n.any_of
+                        .push(branches.into_iter().map(Branch::Schema).collect());
                 }
                 // `classify` and this match list the same keywords; refuse rather than ignore if they drift.
                 other => return Err(unsupported(other, &s.pointer)),
@@ -846,6 +1055,9 @@ impl<'a> Compiler<'a> {
         }
         for other in applied {
             n = n.merge(other);
+        }
+        if !one_of.is_empty() {
+            self.check_one_of(&n, &one_of, &s.pointer)?;
         }
         Ok(n)
     }

@@ -415,7 +415,7 @@ fn the_ambres_schemas_compile() {
 fn refuses_keywords_that_change_validity() {
     for (keyword, value) in [
         ("uniqueItems", json!(true)),
-        ("not", json!({"minimum": 3})),
+        ("not", json!({"pattern": "a"})),
         ("multipleOf", json!(3)),
         ("propertyNames", json!({"maxLength": 2})),
         ("dependentRequired", json!({"a": ["b"]})),
@@ -431,7 +431,11 @@ fn refuses_keywords_that_change_validity() {
             "/properties/p",
         );
     }
-    unsupported_at(json!({"if": {}, "then": {}}), "if", "");
+    unsupported_at(
+        json!({"if": {"pattern": "a"}, "then": {"minLength": 1}}),
+        "if",
+        "",
+    );
     unsupported_at(
         json!({"$ref": "https://example.com/other.json"}),
         "$ref",
@@ -936,6 +940,9 @@ fn unique_items_over_small_domains_are_exact() {
         json!({"type": "array", "items": {"enum": ["a", "b", "c", "a"]}, "uniqueItems": true, "minItems": 2}),
         json!({"type": "array", "items": {"enum": ["a", "b", "c", "d"], "not_a_keyword": 1}, "uniqueItems": true, "maxItems": 2}),
         json!({"type": "array", "items": {"type": "string", "enum": ["a", "b", 1]}, "uniqueItems": true}),
+        // Six values (1,957 sequences) and eight with `maxItems: 3` (401) are within the sequence limit.
+        json!({"type": "array", "items": {"enum": ["a", "b", "c", "e", "f", "g"]}, "uniqueItems": true}),
+        json!({"type": "array", "items": {"enum": ["a", "b", "c", "e", "f", "g", "h", "i"]}, "uniqueItems": true, "maxItems": 3}),
     ] {
         let check = checker(schema.clone());
         let oracle = jsonschema::validator_for(&schema).unwrap();
@@ -959,7 +966,8 @@ fn unique_items_over_small_domains_are_exact() {
     for schema in [
         json!({"type": "array", "items": {"type": "string"}, "uniqueItems": true}),
         json!({"type": "array", "uniqueItems": true}),
-        json!({"type": "array", "items": {"enum": [1, 2, 3, 4, 5, 6]}, "uniqueItems": true}),
+        json!({"type": "array", "items": {"enum": [1, 2, 3, 4, 5, 6, 7]}, "uniqueItems": true}),
+        json!({"type": "array", "items": {"enum": (0..33).collect::<Vec<_>>()}, "uniqueItems": true, "maxItems": 2}),
         json!({"type": "array", "prefixItems": [{"const": 1}], "items": {"const": 2}, "uniqueItems": true}),
     ] {
         unsupported_at(schema, "uniqueItems", "");
@@ -1096,6 +1104,21 @@ fn decidable_not_is_exact_against_the_oracle() {
         json!({"required": []}),
         json!({"anyOf": [{"required": ["a"]}, {"required": ["b"]}]}),
         json!({"anyOf": [{"type": "object"}, {"type": "array"}]}),
+        json!({"minimum": 3}),
+        json!({"exclusiveMaximum": 1}),
+        json!({"required": ["a", "b"]}),
+        json!({"type": "string", "maxLength": 2}),
+        json!({"minLength": 2}),
+        json!({"anyOf": [{"required": ["a"]}, {"minimum": 1}]}),
+        json!({"const": 1}),
+        json!({"const": "s"}),
+        json!({"enum": [null, true, 1.5, "s"]}),
+        json!({"type": "integer", "enum": [1, 2, "s"]}),
+        json!({"not": {"const": 1}}),
+        json!({"properties": {"a": {"const": 1}}}),
+        json!({"properties": {"a": {"type": "integer"}}, "required": ["a"]}),
+        json!({"properties": {"b": {"minimum": 2}, "a": true}}),
+        json!({"oneOf": [{"const": 1}, {"type": "string"}]}),
     ] {
         for schema in [
             json!({"not": not}),
@@ -1117,7 +1140,9 @@ fn decidable_not_is_exact_against_the_oracle() {
             for text in values {
                 let valid = oracle.is_valid(&serde_json::from_str(text).unwrap());
                 // The one narrowing: `not` an integer type leaves numbers out.
-                let narrowed = text == "1.5" && not["type"].to_string().contains("integer");
+                let narrowed = text == "1.5"
+                    && not.as_object().is_some_and(|m| m.len() == 1)
+                    && not["type"].to_string().contains("integer");
                 if narrowed {
                     assert!(!check(text), "{schema} on {text}");
                 } else {
@@ -1127,13 +1152,29 @@ fn decidable_not_is_exact_against_the_oracle() {
         }
     }
     for undecidable in [
-        json!({"minimum": 3}),
-        json!({"required": ["a", "b"]}),
-        json!({"type": "string", "maxLength": 2}),
-        json!({"anyOf": [{"required": ["a"]}, {"minimum": 1}]}),
+        json!({"pattern": "a"}),
+        json!({"multipleOf": 2}),
+        json!({"items": {"type": "integer"}}),
+        json!({"minItems": 1}),
+        json!({"additionalProperties": false}),
+        json!({"minProperties": 1}),
+        json!({"anyOf": [{"required": ["a"]}, {"pattern": "a"}]}),
+        json!({"not": {"type": "integer"}}),
     ] {
         unsupported_at(json!({"not": undecidable}), "not", "");
     }
+    // A property's complement is decided when compiled: refused at the property.
+    unsupported_at(
+        json!({"not": {"properties": {"a": {"pattern": "x"}}}}),
+        "not",
+        "/not/properties/a",
+    );
+    // Excluded values of a type with other keywords of that type cannot be subtracted.
+    unsupported_at(
+        json!({"type": "string", "minLength": 1, "not": {"const": "s"}}),
+        "not",
+        "/not",
+    );
 }
 
 #[test]
@@ -1369,4 +1410,256 @@ fn any_key_order_over_its_member_limit_is_a_typed_error() {
     let options = SchemaOptions::default().with_any_key_order(usize::MAX);
     let check = checker_with(schema, &options);
     assert!(check(r#"{"b":1,"a":2}"#) && check(r#"{"a":1,"b":2}"#) && !check("{}"));
+}
+
+/// Values for the `if`/`then`/`else` and complement checks: scalars, and objects over a discriminator
+/// `kind` with members `x` and `y`.
+const CONDITION_VALUES: &[&str] = &[
+    "null",
+    "true",
+    "0",
+    "1",
+    "2",
+    "1.5",
+    r#""a""#,
+    r#""abc""#,
+    "[]",
+    "[1]",
+    "{}",
+    r#"{"kind":"a"}"#,
+    r#"{"kind":"b"}"#,
+    r#"{"kind":"c"}"#,
+    r#"{"kind":1}"#,
+    r#"{"kind":"a","x":1}"#,
+    r#"{"kind":"b","x":1}"#,
+    r#"{"kind":"a","x":"s"}"#,
+    r#"{"kind":"b","y":true}"#,
+    r#"{"kind":"a","y":true}"#,
+    r#"{"kind":"a","x":1,"y":true}"#,
+    r#"{"kind":"c","x":0,"y":false}"#,
+    r#"{"x":1}"#,
+    r#"{"x":0}"#,
+    r#"{"y":true}"#,
+    r#"{"x":1,"y":true}"#,
+];
+
+/// Checks that `schema` compiles (with keys in any order, so that member order is no narrowing here)
+/// and accepts exactly what the `jsonschema` oracle calls valid among [`CONDITION_VALUES`]; a schema with
+/// no valid value may be refused as such. Returns whether it compiled.
+fn assert_exact_on_condition_values(schema: &serde_json::Value) -> bool {
+    let oracle = jsonschema::validator_for(schema).unwrap();
+    // Untyped members nest one level: enough for these values, and small enough in any order.
+    let options = SchemaOptions::default()
+        .with_any_key_order(4)
+        .with_any_value_depth(1);
+    match super::schema_to_regex(schema, &options) {
+        Ok(_) => {}
+        Err(Error::InvalidSchema { .. }) => {
+            for text in CONDITION_VALUES {
+                let value = serde_json::from_str(text).unwrap();
+                assert!(!oracle.is_valid(&value), "{schema} refused, {text} valid");
+            }
+            return false;
+        }
+        Err(e) => panic!("{schema}: {e:?}"),
+    }
+    let check = checker_with(schema.clone(), &options);
+    for text in CONDITION_VALUES {
+        let valid = oracle.is_valid(&serde_json::from_str(text).unwrap());
+        assert_eq!(check(text), valid, "{schema} on {text}");
+    }
+    true
+}
+
+#[test]
+fn if_then_else_is_exact_against_the_oracle() {
+    let conditions = [
+        json!({"properties": {"kind": {"const": "a"}}}),
+        json!({"properties": {"kind": {"const": "a"}}, "required": ["kind"]}),
+        json!({"properties": {"kind": {"enum": ["a", "b"]}}}),
+        json!({"properties": {"kind": {"not": {"const": "a"}}}}),
+        json!({"properties": {"kind": {"type": "string"}}, "required": ["kind"]}),
+        json!({"properties": {"x": {"minimum": 1}}}),
+        json!({"required": ["x"]}),
+        json!({"type": "object"}),
+        json!({"type": "string", "maxLength": 1}),
+        json!({"const": 1}),
+        json!({"not": {"properties": {"kind": {"const": "b"}}}}),
+        json!({"anyOf": [{"properties": {"kind": {"const": "a"}}, "required": ["kind"]}, {"required": ["y"]}]}),
+        json!(true),
+        json!(false),
+    ];
+    let consequences = [
+        json!({"required": ["x"]}),
+        json!({"properties": {"x": {"type": "integer", "minimum": 1}}}),
+        json!({"properties": {"y": {"const": true}}, "required": ["y"]}),
+        json!({"type": "object", "properties": {"kind": {}, "x": {}}, "additionalProperties": false}),
+        json!(false),
+    ];
+    let mut compiled = 0;
+    for condition in &conditions {
+        for then in &consequences {
+            for otherwise in &consequences {
+                // The members listed (with no constraint) so that key order is no narrowing.
+                let listed = json!({"kind": {}, "x": {}, "y": {}});
+                let mut schemas = vec![
+                    json!({"properties": listed, "if": condition, "then": then, "else": otherwise}),
+                    json!({
+                        "type": "object",
+                        "properties": {"kind": {"enum": ["a", "b", "c", 1]}, "x": {}, "y": {}},
+                        "if": condition, "then": then, "else": otherwise
+                    }),
+                ];
+                if then == otherwise {
+                    schemas.push(json!({"properties": listed, "if": condition, "then": then}));
+                    schemas.push(json!({"properties": listed, "if": condition, "else": otherwise}));
+                }
+                for schema in schemas {
+                    compiled += usize::from(assert_exact_on_condition_values(&schema));
+                }
+            }
+        }
+    }
+    assert!(compiled > 500, "only {compiled} compiled");
+}
+
+#[test]
+fn if_then_over_one_discriminator_is_exact_and_pruned() {
+    // One `if`/`then` per value of a discriminator: cases that contradict each other are cut when
+    // compiled, so the regex grows with the number of cases, not with their subsets.
+    let cases: Vec<serde_json::Value> = ["a", "b", "c"]
+        .iter()
+        .zip([json!({"required": ["x"]}), json!({"required": ["y"]}), json!({"properties": {"x": {"const": 0}}})])
+        .map(|(kind, then)| {
+            json!({"if": {"properties": {"kind": {"const": kind}}, "required": ["kind"]}, "then": then})
+        })
+        .collect();
+    let schema = json!({
+        "type": "object",
+        "properties": {"kind": {"type": "string"}, "x": {"type": "integer"}, "y": {"type": "boolean"}},
+        "required": ["kind"],
+        "allOf": cases
+    });
+    assert!(assert_exact_on_condition_values(&schema));
+    // Twelve cases compile well within the node budget.
+    let many: Vec<serde_json::Value> = (0..12)
+        .map(|i| {
+            json!({"if": {"properties": {"kind": {"const": format!("k{i}")}}, "required": ["kind"]},
+                   "then": {"properties": {"x": {"const": i}}, "required": ["x"]}})
+        })
+        .collect();
+    let schema = json!({
+        "type": "object",
+        "properties": {"kind": {"type": "string"}, "x": {"type": "integer"}},
+        "required": ["kind"],
+        "additionalProperties": false,
+        "allOf": many
+    });
+    let check = checker(schema.clone());
+    assert!(check(r#"{"kind":"k3","x":3}"#) && check(r#"{"kind":"other","x":5}"#));
+    assert!(!check(r#"{"kind":"k3","x":4}"#) && !check(r#"{"kind":"k3"}"#));
+}
+
+#[test]
+fn excluded_values_are_exact_for_scalars() {
+    assert_language(
+        json!({"type": "integer", "not": {"enum": [0, 2, 10]}}),
+        &["1", "-1", "3", "9", "11", "100"],
+        &["0", "2", "10"],
+    );
+    assert_language(
+        json!({"type": "number", "minimum": 0, "maximum": 3, "not": {"const": 1}}),
+        &["0", "0.5", "1.5", "3"],
+        &["1", "1.0", "-1", "3.5"],
+    );
+    assert_language(
+        json!({"type": ["boolean", "null"], "not": {"enum": [true, null]}}),
+        &["false"],
+        &["true", "null"],
+    );
+    assert_language(
+        json!({"type": "string", "not": {"enum": ["a", "ab"]}}),
+        &[r#""""#, r#""b""#, r#""abc""#, r#""aa""#],
+        &[r#""a""#, r#""ab""#, r#""\u0061""#],
+    );
+    // The narrowing: strings differing from the excluded ones are written without escapes.
+    assert!(!checker(json!({"type": "string", "not": {"const": "a"}}))(
+        r#""\n""#
+    ));
+    assert_language(
+        json!({"enum": ["a", "b", 1, 2], "not": {"enum": ["b", 2]}}),
+        &[r#""a""#, "1"],
+        &[r#""b""#, "2"],
+    );
+    invalid_at(json!({"const": "a", "not": {"const": "a"}}), "");
+}
+
+/// `oneOf` proofs (types in common, constant or excluded discriminators, required keys another branch
+/// forbids or does not allow, all within the rest of the schema object): every pair of branches under
+/// each context either is refused or compiles exactly, checked against the `jsonschema` oracle.
+#[test]
+fn one_of_proofs_in_context_are_exact_against_the_oracle() {
+    // The members listed (with no constraint) so that key order is no narrowing.
+    let contexts = [
+        json!({"properties": {"kind": {}, "x": {}, "y": {}}}),
+        json!({"type": "object", "properties": {"kind": {}, "x": {}, "y": {}}}),
+        json!({"type": ["object", "string"], "properties": {"kind": {}, "x": {}, "y": {}}}),
+        json!({
+            "type": "object",
+            "properties": {"kind": {"enum": ["a", "b", "c", 1]}, "x": {}, "y": {}},
+            "additionalProperties": false
+        }),
+    ];
+    let branches = [
+        json!({"properties": {"kind": {"const": "a"}}, "required": ["kind"]}),
+        json!({"properties": {"kind": {"const": "b"}}, "required": ["kind"]}),
+        json!({"properties": {"kind": {"not": {"const": "a"}}}, "required": ["kind"]}),
+        json!({"properties": {"kind": {"enum": ["a", "b"]}}, "required": ["kind"]}),
+        json!({"properties": {"kind": {"type": "integer"}}, "required": ["kind"]}),
+        json!({"required": ["x"]}),
+        json!({"properties": {"x": false}}),
+        json!({"not": {"required": ["x"]}}),
+        json!({"type": ["object", "string"], "properties": {"kind": {"const": "c"}}, "required": ["kind"]}),
+        json!({"type": "object", "properties": {"kind": {}}, "additionalProperties": false}),
+        json!({"type": "string"}),
+        json!({"const": "a"}),
+        json!({"not": {"const": "a"}}),
+    ];
+    let mut compiled = 0;
+    for context in &contexts {
+        for (i, a) in branches.iter().enumerate() {
+            for b in &branches[i + 1..] {
+                let mut schema = context.clone();
+                schema["oneOf"] = json!([a, b]);
+                let options = SchemaOptions::default()
+                    .with_any_key_order(4)
+                    .with_any_value_depth(1);
+                match super::schema_to_regex(&schema, &options) {
+                    Err(Error::UnsupportedSchemaKeyword { keyword, .. }) if keyword == "oneOf" => {}
+                    _ => compiled += usize::from(assert_exact_on_condition_values(&schema)),
+                }
+            }
+        }
+    }
+    assert!(compiled >= 60, "only {compiled} compiled");
+    // Proofs that need the context: branches without `type` under an object schema.
+    for schema in [
+        json!({"type": "object", "properties": {"kind": {}, "x": {}, "y": {}}, "oneOf": [
+            {"properties": {"kind": {"const": "a"}}, "required": ["kind"]},
+            {"properties": {"kind": {"const": "b"}}, "required": ["kind"]}
+        ]}),
+        json!({"type": "object", "properties": {"kind": {}, "x": {}, "y": {}}, "oneOf": [{"required": ["x"]}, {"properties": {"x": false}}]}),
+        json!({"type": "object", "properties": {"kind": {"enum": ["a", "b"]}, "x": {}, "y": {}}, "required": ["kind"], "oneOf": [
+            {"properties": {"kind": {"const": "a"}}},
+            {"properties": {"kind": {"const": "b"}}, "required": ["y"]}
+        ]}),
+    ] {
+        assert!(assert_exact_on_condition_values(&schema), "{schema}");
+    }
+    // Without the context the same branches overlap (a string satisfies both).
+    unsupported_at(
+        json!({"oneOf": [{"required": ["x"]}, {"properties": {"x": false}}]}),
+        "oneOf",
+        "",
+    );
 }
