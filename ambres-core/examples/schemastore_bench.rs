@@ -330,7 +330,17 @@ fn refusals(corpus: &Corpus, stride: usize, options: &CompileOptions) -> BoxResu
 
 /// The three compile-time blow-ups of issue 14: time to the first mask at 151k, each.
 fn blow_ups(vocabulary: &Arc<Vocabulary>, options: &CompileOptions) {
-    println!("blow-ups (first mask at 151k):");
+    // The vocabulary's token tries are built once, by its first index: not part of any blow-up.
+    let warm = Instant::now();
+    let _ = TokenIndex::build(
+        &Constraint::JsonSchema(json!({"type": "boolean"})),
+        vocabulary,
+        options,
+    );
+    println!(
+        "blow-ups (first mask at 151k; the vocabulary's first index, which builds its tries, took {} before):",
+        format_ms(warm.elapsed())
+    );
     let blow_ups = [
         (
             "string maxLength 3000",
@@ -350,12 +360,17 @@ fn blow_ups(vocabulary: &Arc<Vocabulary>, options: &CompileOptions) {
                 let guide = Guide::new(Arc::clone(&index));
                 std::hint::black_box(guide.mask());
                 let elapsed = t.elapsed();
+                let stats = index.stats();
                 println!(
-                    "  {label}: {} ({} DFA states built, lazy DFA: {}, {} KiB)",
+                    "  {label}: {} (schema → regex {:.1} ms, regex → automaton {:.1} ms; {} DFA states \
+                     built, lazy DFA: {}, derivatives: {}, {} KiB)",
                     format_ms(elapsed),
-                    index.stats().dfa_states,
-                    index.stats().lazy_dfa,
-                    index.stats().index_bytes / 1024
+                    stats.regex_ms,
+                    stats.automaton_ms,
+                    stats.dfa_states,
+                    stats.lazy_dfa,
+                    stats.derivative_dfa,
+                    stats.index_bytes / 1024
                 );
             }
             Err(e) => println!("  {label}: refused after {}: {e}", format_ms(t.elapsed())),
