@@ -17,9 +17,14 @@
 //!
 //!   `--tasks N` runs the first N tasks only.
 //!
+//! Threads: both backends use the same number, printed first: `--threads N`, else the number of cores
+//! candle counts (`RAYON_NUM_THREADS` when set, otherwise the physical cores). candle reads it from
+//! `CANDLE_NUM_THREADS`/`RAYON_NUM_THREADS` when its thread pools start, so the bench sets both before
+//! loading anything; llama.cpp gets it through `LlamaCppBuilder::with_threads`.
+//!
 //! Run (SmolLM2 from scripts/fixtures.sh):
 //!   cargo bench -p ambres-candle --bench vs_llama_cpp -- [--parity | --parity-self candle|llama.cpp] [--tasks N] [--tokens N]
-//!   [--rounds R] [--model GGUF] [--tokenizer tokenizer.json] [--own-template] [--llama-template NAME]
+//!   [--rounds R] [--threads N] [--model GGUF] [--tokenizer tokenizer.json] [--own-template] [--llama-template NAME]
 //! Gemma 3 (its GGUF has no chat template: candle renders the one in tokenizer_config.json, llama.cpp its
 //! built-in `gemma`): `--model …/gemma-3-270m-q4_k_m.gguf --tokenizer …/tokenizers/gemma3/tokenizer.json
 //! --own-template --llama-template gemma`.
@@ -50,6 +55,7 @@ struct Args {
     chatml: bool,
     llama_template: Option<String>,
     tasks: usize,
+    threads: Option<usize>,
 }
 
 fn parse_args() -> Args {
@@ -68,6 +74,7 @@ fn parse_args() -> Args {
         chatml: true,
         llama_template: None,
         tasks: 50,
+        threads: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -88,6 +95,15 @@ fn parse_args() -> Args {
             "--own-template" => args.chatml = false,
             "--llama-template" => args.llama_template = Some(value()),
             "--tasks" => args.tasks = value().parse().expect("--tasks N"),
+            "--threads" => {
+                args.threads = Some(
+                    value()
+                        .parse()
+                        .ok()
+                        .filter(|&n| n > 0)
+                        .expect("--threads N >= 1"),
+                )
+            }
             "--bench" => {}
             other => panic!("unknown argument {other}"),
         }
@@ -131,6 +147,19 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     let args = parse_args();
+    if let Some(n) = args.threads {
+        // SAFETY: no other thread runs yet (nothing is loaded; candle's pools start on first use).
+        unsafe {
+            std::env::set_var("CANDLE_NUM_THREADS", n.to_string());
+            std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+        }
+    }
+    // candle's product pool reads CANDLE_NUM_THREADS first, then what `get_num_threads` reads.
+    let threads = args
+        .threads
+        .or_else(|| std::env::var("CANDLE_NUM_THREADS").ok()?.parse().ok())
+        .unwrap_or_else(candle_core::utils::get_num_threads);
+    println!("threads: candle {threads}, llama.cpp {threads}");
     let (rss0, _) = memory_mib();
     let candle_builder = || {
         let mut builder = CandleBuilder::new(&args.model);
@@ -143,7 +172,9 @@ fn main() {
         builder
     };
     let llama_builder = || {
-        let builder = LlamaCppBuilder::new(&args.model).with_context_size(2048);
+        let builder = LlamaCppBuilder::new(&args.model)
+            .with_context_size(2048)
+            .with_threads(u32::try_from(threads).expect("--threads fits u32"));
         match &args.llama_template {
             Some(t) => builder.with_chat_template(t),
             None => builder,

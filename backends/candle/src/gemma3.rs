@@ -24,6 +24,9 @@ use candle_core::quantized::{QMatMul, gguf_file};
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 use candle_transformers::quantized_nn::RmsNorm;
 
+use crate::kernels::QLinear;
+use crate::kv_cache::KvCache;
+
 /// Every `SLIDING_WINDOW_PATTERN`-th layer attends globally (Gemma 3; llama.cpp uses the same).
 const SLIDING_WINDOW_PATTERN: usize = 6;
 /// Rotary base of the sliding-window layers.
@@ -92,24 +95,25 @@ impl Rotary {
 
 #[derive(Clone, Debug)]
 struct Layer {
-    q: QMatMul,
-    k: QMatMul,
-    v: QMatMul,
-    o: QMatMul,
+    q: QLinear,
+    k: QLinear,
+    v: QLinear,
+    o: QLinear,
     q_norm: RmsNorm,
     k_norm: RmsNorm,
     attn_norm: RmsNorm,
     post_attn_norm: RmsNorm,
     ffn_norm: RmsNorm,
     post_ffn_norm: RmsNorm,
-    gate: QMatMul,
-    up: QMatMul,
-    down: QMatMul,
+    gate: QLinear,
+    up: QLinear,
+    down: QLinear,
     /// `Some(window)` for a sliding-window layer: a query sees the keys less than `window` positions back.
     window: Option<usize>,
     rotary: Rotary,
     /// Keys and values of the positions evaluated so far (batch, kv heads, positions, head_dim).
-    cache: Option<(Tensor, Tensor)>,
+    keys: KvCache,
+    values: KvCache,
 }
 
 /// Gemma 3 weights with their KV cache. Cloning shares the weights and the cache tensors (a snapshot).
@@ -121,7 +125,7 @@ pub(crate) struct Gemma3 {
     embedding_scale: f64,
     layers: Vec<Layer>,
     norm: RmsNorm,
-    output: QMatMul,
+    output: QLinear,
     heads: usize,
     kv_heads: usize,
     head_dim: usize,
@@ -178,40 +182,42 @@ impl Gemma3 {
         let tensor = |name: &str, reader: &mut R| content.tensor(reader, name, device);
         let global = Rotary::new(head_dim, global_base, max_positions, device)?;
         let local = Rotary::new(head_dim, LOCAL_ROPE_BASE, max_positions, device)?;
-        let embeddings = QMatMul::from_qtensor(tensor("token_embd.weight", reader)?)?;
+        let table = std::sync::Arc::new(tensor("token_embd.weight", reader)?);
+        let embeddings = QMatMul::from_arc(table.clone())?;
         let norm = RmsNorm::from_qtensor(tensor("output_norm.weight", reader)?, eps)?;
         // Tied only when the file has no `output.weight` (the same quantized tensor, shared, not copied);
         // one that is there but unreadable is an error.
         let output = if content.tensor_infos.contains_key("output.weight") {
-            QMatMul::from_qtensor(tensor("output.weight", reader)?)?
+            QLinear::from_qtensor(tensor("output.weight", reader)?)?
         } else {
-            embeddings.clone()
+            QLinear::from_arc(table)?
         };
         let mut layers = Vec::with_capacity(blocks);
         for i in 0..blocks {
             let mut get = |name: &str| tensor(&format!("blk.{i}.{name}.weight"), reader);
             let global_layer = (i + 1).is_multiple_of(SLIDING_WINDOW_PATTERN);
             layers.push(Layer {
-                q: QMatMul::from_qtensor(get("attn_q")?)?,
-                k: QMatMul::from_qtensor(get("attn_k")?)?,
-                v: QMatMul::from_qtensor(get("attn_v")?)?,
-                o: QMatMul::from_qtensor(get("attn_output")?)?,
+                q: QLinear::from_qtensor(get("attn_q")?)?,
+                k: QLinear::from_qtensor(get("attn_k")?)?,
+                v: QLinear::from_qtensor(get("attn_v")?)?,
+                o: QLinear::from_qtensor(get("attn_output")?)?,
                 q_norm: RmsNorm::from_qtensor(get("attn_q_norm")?, eps)?,
                 k_norm: RmsNorm::from_qtensor(get("attn_k_norm")?, eps)?,
                 attn_norm: RmsNorm::from_qtensor(get("attn_norm")?, eps)?,
                 post_attn_norm: RmsNorm::from_qtensor(get("post_attention_norm")?, eps)?,
                 ffn_norm: RmsNorm::from_qtensor(get("ffn_norm")?, eps)?,
                 post_ffn_norm: RmsNorm::from_qtensor(get("post_ffw_norm")?, eps)?,
-                gate: QMatMul::from_qtensor(get("ffn_gate")?)?,
-                up: QMatMul::from_qtensor(get("ffn_up")?)?,
-                down: QMatMul::from_qtensor(get("ffn_down")?)?,
+                gate: QLinear::from_qtensor(get("ffn_gate")?)?,
+                up: QLinear::from_qtensor(get("ffn_up")?)?,
+                down: QLinear::from_qtensor(get("ffn_down")?)?,
                 window: (!global_layer).then_some(window),
                 rotary: if global_layer {
                     global.clone()
                 } else {
                     local.clone()
                 },
-                cache: None,
+                keys: KvCache::default(),
+                values: KvCache::default(),
             });
         }
         Ok(Gemma3 {
@@ -238,10 +244,7 @@ impl Gemma3 {
                 self.max_positions
             );
         }
-        let cached = self.layers[0]
-            .cache
-            .as_ref()
-            .map_or(Ok(0), |(k, _)| k.dim(2))?;
+        let cached = self.layers[0].keys.len();
         if position != 0 && position != cached {
             candle_core::bail!("position {position} does not follow the {cached} cached positions");
         }
@@ -288,13 +291,11 @@ impl Layer {
             position,
         )?;
         let v = split(self.v.forward(x)?, kv_heads)?;
-        let (k, v) = match (&self.cache, position) {
-            (Some((ck, cv)), p) if p > 0 => {
-                (Tensor::cat(&[ck, &k], 2)?, Tensor::cat(&[cv, &v], 2)?)
-            }
-            _ => (k, v),
-        };
-        self.cache = Some((k.clone(), v.clone()));
+        if position == 0 {
+            self.keys = KvCache::default();
+            self.values = KvCache::default();
+        }
+        let (k, v) = (self.keys.append(&k)?, self.values.append(&v)?);
         let keys = position + length;
         let repeat = heads / kv_heads;
         let k = candle_transformers::utils::repeat_kv(k, repeat)?.contiguous()?;
@@ -338,7 +339,11 @@ mod tests {
 
     fn layer_window(window: Option<usize>) -> Layer {
         // Only `window` matters for the mask.
-        let q = || QMatMul::Tensor(Tensor::zeros((2, 2), DType::F32, &Device::Cpu).unwrap());
+        let q = || {
+            QLinear::Candle(QMatMul::Tensor(
+                Tensor::zeros((2, 2), DType::F32, &Device::Cpu).unwrap(),
+            ))
+        };
         let norm = || {
             let w = candle_core::quantized::QTensor::quantize(
                 &Tensor::ones(2, DType::F32, &Device::Cpu).unwrap(),
@@ -363,7 +368,8 @@ mod tests {
             down: q(),
             window,
             rotary: Rotary::new(2, 10_000.0, 8, &Device::Cpu).unwrap(),
-            cache: None,
+            keys: KvCache::default(),
+            values: KvCache::default(),
         }
     }
 

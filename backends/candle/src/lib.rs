@@ -56,6 +56,9 @@
 mod gemma3;
 mod gguf;
 mod imageops;
+mod kernels;
+mod kv_cache;
+mod llama;
 mod llava;
 mod lora;
 mod model;

@@ -5,6 +5,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_transformers::models::{quantized_llama, quantized_qwen3};
 
 use crate::gemma3::Gemma3;
+use crate::llama::Llama;
 
 use crate::gguf::GgufFile;
 use crate::runtime::candle_error;
@@ -16,8 +17,11 @@ pub const SUPPORTED_ARCHITECTURES: &[&str] = &["llama", "qwen3", "gemma3"];
 /// copies the cache handles, so a clone is a snapshot of the sequence evaluated so far.
 #[derive(Clone, Debug)]
 pub(crate) enum TextWeights {
-    /// The llama family (Llama 1–3, SmolLM, Mistral-style GGUFs with `llama.*` keys).
-    Llama(quantized_llama::ModelWeights),
+    /// The dense llama family (Llama 1–3, SmolLM, Mistral-style GGUFs with `llama.*` keys), on this
+    /// crate's module (`llama.rs`: its linear layers run on `kernels.rs`).
+    Llama(Llama),
+    /// Mixture-of-experts llama GGUFs (`llama.expert_count` > 1), on candle-transformers' module.
+    LlamaExperts(quantized_llama::ModelWeights),
     /// Qwen3.
     Qwen3(quantized_qwen3::ModelWeights),
     /// Gemma 3 (this crate's module: candle-transformers' computes another model, see `gemma3.rs`).
@@ -26,7 +30,7 @@ pub(crate) enum TextWeights {
 
 impl TextWeights {
     /// Loads the tensors of `file` for its architecture; `max_positions` sizes the rotary tables where the
-    /// module takes it (Gemma 3).
+    /// module takes it (dense llama, Gemma 3).
     ///
     /// # Errors
     /// [`Error::Unsupported`] for an architecture outside [`SUPPORTED_ARCHITECTURES`] (the message names
@@ -44,8 +48,11 @@ impl TextWeights {
         } = file;
         let reader = &mut reader;
         let loaded = match arch.as_str() {
+            "llama" if crate::llama::is_dense(&content) => {
+                Llama::from_gguf(&content, reader, max_positions, device).map(TextWeights::Llama)
+            }
             "llama" => quantized_llama::ModelWeights::from_gguf(content, reader, device)
-                .map(TextWeights::Llama),
+                .map(TextWeights::LlamaExperts),
             "qwen3" => quantized_qwen3::ModelWeights::from_gguf(content, reader, device)
                 .map(TextWeights::Qwen3),
             "gemma3" => {
@@ -81,6 +88,7 @@ impl TextWeights {
             .map_err(|e| candle_error("cannot build the input tensor", e))?;
         let logits = match self {
             TextWeights::Llama(m) => m.forward(&input, position),
+            TextWeights::LlamaExperts(m) => m.forward(&input, position),
             TextWeights::Qwen3(m) => m.forward(&input, position),
             TextWeights::Gemma3(m) => m.forward(&input, position),
         }

@@ -1,0 +1,292 @@
+//! The llama family from GGUF (Llama 1–3, SmolLM, Mistral-style files with `llama.*` keys), built here
+//! from candle's quantized operations so that its linear layers can run on [`QLinear`]: candle-transformers'
+//! `quantized_llama` holds candle's `QMatMul`, which multiplies Q4_1 weights (SmolLM2-135M Q4_1) with
+//! scalar code on x86.
+//!
+//! It computes what `quantized_llama` 0.11.1 computes, operation for operation (the parity tests against
+//! llama.cpp and the kit run on it): RMS norm before attention and feed-forward; interleaved rotary
+//! positions (`rope.freq_base`, default 10,000) over `rope.dimension_count`; grouped-query attention scaled
+//! by 1/√head with a causal mask for batches; a SiLU-gated feed-forward; the output layer tied to the
+//! embeddings when the GGUF has no `output.weight`. Differences: the embedding table stays quantized (rows
+//! dequantized on lookup, the same values as `quantized_llama`'s dequantized table, 85 MiB less for
+//! SmolLM2), an `output.weight` that is listed but unreadable is an error instead of a silent tie, and the
+//! file's `rope.freq_base`, when present, must be a number. Mixture-of-experts files
+//! (`llama.expert_count` > 1) load through `quantized_llama` instead ([`is_dense`]).
+
+use candle_core::quantized::{QMatMul, gguf_file};
+use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
+use candle_transformers::quantized_nn::RmsNorm;
+
+use crate::kernels::QLinear;
+use crate::kv_cache::KvCache;
+
+/// Rotary base when the GGUF has no `llama.rope.freq_base` (as `quantized_llama`).
+const DEFAULT_ROPE_BASE: f32 = 10_000.0;
+
+/// Whether a `llama` GGUF is a dense model (no experts), which this module loads.
+pub(crate) fn is_dense(content: &gguf_file::Content) -> bool {
+    content
+        .metadata
+        .get("llama.expert_count")
+        .and_then(|v| v.to_u32().ok())
+        .is_none_or(|n| n <= 1)
+}
+
+#[derive(Clone, Debug)]
+struct Layer {
+    q: QLinear,
+    k: QLinear,
+    v: QLinear,
+    o: QLinear,
+    attn_norm: RmsNorm,
+    ffn_norm: RmsNorm,
+    gate: QLinear,
+    up: QLinear,
+    down: QLinear,
+    /// Keys and values of the positions evaluated so far (batch, kv heads, positions, head_dim).
+    keys: KvCache,
+    values: KvCache,
+}
+
+/// Llama-family weights with their KV cache. Cloning shares the weights and the cache tensors (a snapshot).
+#[derive(Clone, Debug)]
+pub(crate) struct Llama {
+    /// The embedding table, kept quantized.
+    embeddings: QMatMul,
+    layers: Vec<Layer>,
+    norm: RmsNorm,
+    output: QLinear,
+    cos: Tensor,
+    sin: Tensor,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+    max_positions: usize,
+}
+
+impl Llama {
+    /// Loads the tensors of a dense `llama` GGUF, with rotary tables for `max_positions` positions.
+    pub(crate) fn from_gguf<R: std::io::Read + std::io::Seek>(
+        content: &gguf_file::Content,
+        reader: &mut R,
+        max_positions: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        let key = |name: &str| {
+            content
+                .metadata
+                .get(&format!("llama.{name}"))
+                .ok_or_else(|| {
+                    candle_core::Error::Msg(format!("no `llama.{name}` in the metadata"))
+                })
+        };
+        let heads = key("attention.head_count")?.to_u32()? as usize;
+        let kv_heads = key("attention.head_count_kv")?.to_u32()? as usize;
+        let blocks = key("block_count")?.to_u32()? as usize;
+        let width = key("embedding_length")?.to_u32()? as usize;
+        let rope_dim = key("rope.dimension_count")?.to_u32()? as usize;
+        let eps = f64::from(key("attention.layer_norm_rms_epsilon")?.to_f32()?);
+        let base = match content.metadata.get("llama.rope.freq_base") {
+            None => DEFAULT_ROPE_BASE,
+            Some(v) => v
+                .to_f32()
+                .map_err(|e| candle_core::Error::Msg(format!("`llama.rope.freq_base`: {e}")))?,
+        };
+        if blocks == 0 {
+            candle_core::bail!("`llama.block_count` is 0: the model has no layers");
+        }
+        if heads == 0
+            || kv_heads == 0
+            || !heads.is_multiple_of(kv_heads)
+            || !width.is_multiple_of(heads)
+            || rope_dim != width / heads
+            || !rope_dim.is_multiple_of(2)
+        {
+            candle_core::bail!(
+                "unusable attention shape: width {width}, {heads} heads, {kv_heads} KV heads, rotary \
+                 dimension {rope_dim}"
+            );
+        }
+        let head_dim = width / heads;
+        let (cos, sin) = rotary_tables(rope_dim, base, max_positions, device)?;
+        let tensor = |name: &str, reader: &mut R| content.tensor(reader, name, device);
+        let table = std::sync::Arc::new(tensor("token_embd.weight", reader)?);
+        let embeddings = QMatMul::from_arc(table.clone())?;
+        // Tied only when the file has no `output.weight` (the table shared, not copied).
+        let output = if content.tensor_infos.contains_key("output.weight") {
+            QLinear::from_qtensor(tensor("output.weight", reader)?)?
+        } else {
+            QLinear::from_arc(table)?
+        };
+        let norm = RmsNorm::from_qtensor(tensor("output_norm.weight", reader)?, eps)?;
+        let mut layers = Vec::with_capacity(blocks);
+        for i in 0..blocks {
+            let mut get = |name: &str| tensor(&format!("blk.{i}.{name}.weight"), reader);
+            layers.push(Layer {
+                q: QLinear::from_qtensor(get("attn_q")?)?,
+                k: QLinear::from_qtensor(get("attn_k")?)?,
+                v: QLinear::from_qtensor(get("attn_v")?)?,
+                o: QLinear::from_qtensor(get("attn_output")?)?,
+                attn_norm: RmsNorm::from_qtensor(get("attn_norm")?, eps)?,
+                ffn_norm: RmsNorm::from_qtensor(get("ffn_norm")?, eps)?,
+                gate: QLinear::from_qtensor(get("ffn_gate")?)?,
+                up: QLinear::from_qtensor(get("ffn_up")?)?,
+                down: QLinear::from_qtensor(get("ffn_down")?)?,
+                keys: KvCache::default(),
+                values: KvCache::default(),
+            });
+        }
+        Ok(Llama {
+            embeddings,
+            layers,
+            norm,
+            output,
+            cos,
+            sin,
+            heads,
+            kv_heads,
+            head_dim,
+            max_positions,
+        })
+    }
+
+    /// Evaluates `tokens` (batch, length) at positions `position..`, after the `position` positions the
+    /// cache holds (0 starts over), and returns the logits of the last position (batch, vocabulary).
+    pub(crate) fn forward(&mut self, tokens: &Tensor, position: usize) -> Result<Tensor> {
+        let (batch, length) = tokens.dims2()?;
+        if length == 0 || position + length > self.max_positions {
+            candle_core::bail!(
+                "positions {position}..{} are outside 1..={}",
+                position + length,
+                self.max_positions
+            );
+        }
+        let cached = self.layers[0].keys.len();
+        if position != 0 && position != cached {
+            candle_core::bail!("position {position} does not follow the {cached} cached positions");
+        }
+        let mask = if length > 1 {
+            Some(candle_transformers::utils::build_causal_mask(
+                length,
+                position,
+                tokens.device(),
+            )?)
+        } else {
+            None
+        };
+        let embedded = self.embeddings.embedding(&tokens.flatten_all()?)?;
+        let mut x = embedded.reshape((batch, length, ()))?;
+        let shape = (self.heads, self.kv_heads, self.head_dim);
+        for layer in &mut self.layers {
+            let attended = layer.attention(
+                &layer.attn_norm.forward(&x)?,
+                mask.as_ref(),
+                position,
+                shape,
+                (&self.cos, &self.sin),
+            )?;
+            let x1 = (attended + &x)?;
+            let h = layer.ffn_norm.forward(&x1)?;
+            let gated =
+                (candle_nn::ops::silu(&layer.gate.forward(&h)?)? * layer.up.forward(&h)?)?;
+            x = (layer.down.forward(&gated)? + x1)?;
+        }
+        let x = self.norm.forward(&x)?;
+        self.output.forward(&x.i((.., length - 1, ..))?)
+    }
+}
+
+/// Cosine and sine of `position · base^(−i / dim)` for the even `i < dim`, positions `0..max_positions`
+/// (as `quantized_llama` computes them).
+fn rotary_tables(
+    dim: usize,
+    base: f32,
+    max_positions: usize,
+    device: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let theta: Vec<f32> = (0..dim)
+        .step_by(2)
+        .map(|i| 1f32 / base.powf(i as f32 / dim as f32))
+        .collect();
+    let count = theta.len();
+    let theta = Tensor::new(theta.as_slice(), device)?;
+    let angles = Tensor::arange(0, max_positions as u32, device)?
+        .to_dtype(DType::F32)?
+        .reshape((max_positions, 1))?
+        .matmul(&theta.reshape((1, count))?)?;
+    Ok((angles.cos()?, angles.sin()?))
+}
+
+impl Layer {
+    fn attention(
+        &mut self,
+        x: &Tensor,
+        mask: Option<&Tensor>,
+        position: usize,
+        (heads, kv_heads, head_dim): (usize, usize, usize),
+        (cos, sin): (&Tensor, &Tensor),
+    ) -> Result<Tensor> {
+        let (batch, length, width) = x.dims3()?;
+        let rotate = |t: Tensor| -> Result<Tensor> {
+            let cos = cos.narrow(0, position, length)?;
+            let sin = sin.narrow(0, position, length)?;
+            candle_nn::rotary_emb::rope_i(&t.contiguous()?, &cos, &sin)
+        };
+        let q = self
+            .q
+            .forward(x)?
+            .reshape((batch, length, heads, head_dim))?
+            .transpose(1, 2)?;
+        let k = self
+            .k
+            .forward(x)?
+            .reshape((batch, length, kv_heads, head_dim))?
+            .transpose(1, 2)?;
+        let v = self
+            .v
+            .forward(x)?
+            .reshape((batch, length, kv_heads, head_dim))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let (q, k) = (rotate(q)?, rotate(k)?);
+        if position == 0 {
+            self.keys = KvCache::default();
+            self.values = KvCache::default();
+        }
+        let (k, v) = (self.keys.append(&k)?, self.values.append(&v)?);
+        let repeat = heads / kv_heads;
+        let k = candle_transformers::utils::repeat_kv(k, repeat)?;
+        let v = candle_transformers::utils::repeat_kv(v, repeat)?;
+        let scores = (q.matmul(&k.t()?)? / (head_dim as f64).sqrt())?;
+        let scores = match mask {
+            None => scores,
+            Some(mask) => {
+                let mask = mask.broadcast_as(scores.shape())?;
+                let hidden = Tensor::new(f32::NEG_INFINITY, scores.device())?
+                    .broadcast_as(scores.shape().dims())?;
+                mask.where_cond(&hidden, &scores)?
+            }
+        };
+        let weights = candle_nn::ops::softmax_last_dim(&scores)?;
+        let out = weights
+            .matmul(&v.contiguous()?)?
+            .transpose(1, 2)?
+            .reshape((batch, length, width))?;
+        self.o.forward(&out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rotary_tables_are_cos_and_sin_of_position_times_frequency() {
+        let (cos, sin) = rotary_tables(4, 100.0, 3, &Device::Cpu).unwrap();
+        let (cos, sin) = (cos.to_vec2::<f32>().unwrap(), sin.to_vec2::<f32>().unwrap());
+        // Frequencies 1 and 1/10 for dimension 4, base 100.
+        assert!((cos[2][0] - 2f32.cos()).abs() < 1e-6);
+        assert!((sin[2][1] - 0.2f32.sin()).abs() < 1e-6);
+        assert_eq!(cos.len(), 3);
+    }
+}
