@@ -16,6 +16,18 @@
 //!   at a time (batch size 1): the noise floor of that backend's kernels.
 //!
 //!   `--tasks N` runs the first N tasks only.
+//! - `--dump DIR`: the first N tasks' turn-1 prompt texts (each backend's rendering), candle's prompt tokens
+//!   and both backends' first-step logits, for `scripts/reference_forward.py` (a float64 numpy forward pass
+//!   of the same GGUF) to compare against.
+//!
+//! Settings: `--kv-cache f16|f32` and `--flash-attention auto|on|off` set llama.cpp's context (default here
+//! `f32` and `off`: F32 attention like candle's; llama.cpp's own defaults are `f16` and `auto`, which is on
+//! for the CPU); `--candle-batch N` sets candle's prompt batch (1 is its batch-invariant mode);
+//! `--f32-copy` runs both backends on an F32 copy of the model written to a temporary folder. Why that
+//! matters: both backends round each matrix product's input to 8-bit blocks for quantized weights, and that
+//! rounding turns float noise of 6e-8 into logit differences of up to 0.7 on SmolLM2 Q4_1 (measured with
+//! the reference script), so on quantized files the two can agree only as far as two float32
+//! implementations of ggml's arithmetic can; on the F32 copy nothing is rounded to 8 bits.
 //!
 //! Threads: both backends use the same number, printed first: `--threads N`, else the number of cores
 //! candle counts (`RAYON_NUM_THREADS` when set, otherwise the physical cores). candle reads it from
@@ -23,13 +35,18 @@
 //! loading anything; llama.cpp gets it through `LlamaCppBuilder::with_threads`.
 //!
 //! Run (SmolLM2 from scripts/fixtures.sh):
-//!   cargo bench -p ambres-candle --bench vs_llama_cpp -- [--parity | --parity-self candle|llama.cpp] [--tasks N] [--tokens N]
-//!   [--rounds R] [--threads N] [--model GGUF] [--tokenizer tokenizer.json] [--own-template] [--llama-template NAME]
+//!   cargo bench -p ambres-candle --bench vs_llama_cpp -- [--parity | --parity-self candle|llama.cpp | --dump DIR]
+//!   [--tasks N] [--tokens N] [--rounds R] [--threads N] [--model GGUF] [--tokenizer tokenizer.json]
+//!   [--own-template] [--llama-template NAME] [--kv-cache f16|f32] [--flash-attention auto|on|off]
+//!   [--candle-batch N] [--f32-copy]
 //! Gemma 3 (its GGUF has no chat template: candle renders the one in tokenizer_config.json, llama.cpp its
 //! built-in `gemma`): `--model …/gemma-3-270m-q4_k_m.gguf --tokenizer …/tokenizers/gemma3/tokenizer.json
 //! --own-template --llama-template gemma`.
 //! The parity mode needs no release build: `cargo test -p ambres-candle --bench vs_llama_cpp -- --parity`
 //! (the test profile optimises candle; llama.cpp is always built optimised).
+
+#[path = "../tests/common/mod.rs"]
+mod common;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -41,7 +58,7 @@ use ambres_core::model::{
     ChatReply, ChatRequest, LocalVlm, Message, TokenModel, TokenSession, Vlm,
 };
 use ambres_core::outputs::{AmbiguityVerdict, SchemaOutput};
-use ambres_llama_cpp::LlamaCppBuilder;
+use ambres_llama_cpp::{FlashAttention, KvCache, LlamaCppBuilder};
 
 /// llama.cpp's built-in ChatML rendering, so both backends see the same prompt.
 const LLAMA_CPP_CHATML: &str = "{% for message in messages %}{{ '<|im_start|>' + message['role'] + '\n' + message['content'] + '<|im_end|>\n' }}{% endfor %}{% if add_generation_prompt %}{{ '<|im_start|>assistant\n' }}{% endif %}";
@@ -56,6 +73,11 @@ struct Args {
     llama_template: Option<String>,
     tasks: usize,
     threads: Option<usize>,
+    dump: Option<PathBuf>,
+    kv_cache: KvCache,
+    flash_attention: FlashAttention,
+    candle_batch: Option<usize>,
+    f32_copy: bool,
 }
 
 fn parse_args() -> Args {
@@ -75,6 +97,11 @@ fn parse_args() -> Args {
         llama_template: None,
         tasks: 50,
         threads: None,
+        dump: None,
+        kv_cache: KvCache::F32,
+        flash_attention: FlashAttention::Disabled,
+        candle_batch: None,
+        f32_copy: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -103,6 +130,26 @@ fn parse_args() -> Args {
                         .filter(|&n| n > 0)
                         .expect("--threads N >= 1"),
                 )
+            }
+            "--dump" => args.dump = Some(PathBuf::from(value())),
+            "--kv-cache" => {
+                args.kv_cache = match value().as_str() {
+                    "f16" => KvCache::F16,
+                    "f32" => KvCache::F32,
+                    other => panic!("--kv-cache f16|f32, not {other}"),
+                }
+            }
+            "--flash-attention" => {
+                args.flash_attention = match value().as_str() {
+                    "auto" => FlashAttention::Auto,
+                    "on" => FlashAttention::Enabled,
+                    "off" => FlashAttention::Disabled,
+                    other => panic!("--flash-attention auto|on|off, not {other}"),
+                }
+            }
+            "--f32-copy" => args.f32_copy = true,
+            "--candle-batch" => {
+                args.candle_batch = Some(value().parse().expect("--candle-batch N"))
             }
             "--bench" => {}
             other => panic!("unknown argument {other}"),
@@ -146,7 +193,15 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
-    let args = parse_args();
+    let mut args = parse_args();
+    // Kept until the end of main: the F32 copy lives in it.
+    let scratch = tempfile::tempdir().unwrap();
+    if args.f32_copy {
+        let copy = scratch.path().join("f32-copy.gguf");
+        common::rewrite_gguf(&args.model, &copy, &|_, t| Some(t));
+        println!("F32 copy of {}", args.model.display());
+        args.model = copy;
+    }
     if let Some(n) = args.threads {
         // SAFETY: no other thread runs yet (nothing is loaded; candle's pools start on first use).
         unsafe {
@@ -169,12 +224,17 @@ fn main() {
         if let Some(t) = &args.tokenizer {
             builder = builder.with_tokenizer(t);
         }
+        if let Some(n) = args.candle_batch {
+            builder = builder.with_batch_size(n);
+        }
         builder
     };
     let llama_builder = || {
         let builder = LlamaCppBuilder::new(&args.model)
             .with_context_size(2048)
-            .with_threads(u32::try_from(threads).expect("--threads fits u32"));
+            .with_threads(u32::try_from(threads).expect("--threads fits u32"))
+            .with_kv_cache(args.kv_cache)
+            .with_flash_attention(args.flash_attention);
         match &args.llama_template {
             Some(t) => builder.with_chat_template(t),
             None => builder,
@@ -194,6 +254,10 @@ fn main() {
         rss1 - rss0,
         rss2 - rss1
     );
+    if let Some(dir) = &args.dump {
+        dump(dir, &candle, &llama, args.tasks);
+        return;
+    }
     match args.parity {
         None => throughput(&args, candle, llama),
         Some(Pair::CandleLlama) => parity(("candle", candle), ("llama.cpp", llama), args.tasks),
@@ -295,6 +359,51 @@ fn parity<A: TokenModel, B: TokenModel>(
         started.elapsed().as_secs_f64(),
         n = all.len()
     );
+}
+
+/// `--dump DIR`: for the first `count` tasks' turn-1 prompts, the prompt text each backend renders, candle's
+/// prompt tokens (JSON) and each backend's first-step logits (little-endian f32), for a third
+/// implementation to compare against (`scripts/reference_forward.py`).
+fn dump(
+    dir: &std::path::Path,
+    candle: &ambres_candle::CandleModel,
+    llama: &ambres_llama_cpp::LlamaCppModel,
+    count: usize,
+) {
+    std::fs::create_dir_all(dir).unwrap();
+    let write_f32 = |name: String, v: &[f32]| {
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        std::fs::write(dir.join(name), bytes).unwrap();
+    };
+    for (i, (scene, task)) in ambres_test_support::tabletop::tasks()
+        .iter()
+        .take(count)
+        .enumerate()
+    {
+        let messages = vec![ambres_test_support::tabletop::first_message(scene, task)];
+        let text = candle.render_prompt(&messages).unwrap();
+        std::fs::write(dir.join(format!("task{i}.candle.txt")), &text).unwrap();
+        std::fs::write(
+            dir.join(format!("task{i}.llama.txt")),
+            llama.render_prompt(&messages).unwrap(),
+        )
+        .unwrap();
+        let tokens = candle.tokenize(&text).unwrap();
+        std::fs::write(
+            dir.join(format!("task{i}.tokens.json")),
+            format!("{tokens:?}"),
+        )
+        .unwrap();
+        write_f32(
+            format!("task{i}.candle.f32"),
+            candle.start(&messages).unwrap().logits().unwrap(),
+        );
+        write_f32(
+            format!("task{i}.llama.f32"),
+            llama.start(&messages).unwrap().logits().unwrap(),
+        );
+    }
+    println!("dumped {count} prompts to {}", dir.display());
 }
 
 /// Characters two texts share from their start.

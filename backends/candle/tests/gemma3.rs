@@ -11,9 +11,11 @@ use ambres_core::outputs::{
     AMBIGUITY_SCHEMA, AmbiguityVerdict, SchemaOutput, TASK_OBJECTS_SCHEMA, TaskObjects,
 };
 use ambres_core::prompts;
-use ambres_llama_cpp::{LlamaCppBuilder, LlamaCppModel};
+use ambres_llama_cpp::{FlashAttention, KvCache, LlamaCppBuilder, LlamaCppModel};
 use ambres_test_support::require_fixture;
 use ambres_test_support::tabletop;
+
+mod common;
 
 const GEMMA3: &str = "models/gemma-3-270m-q4_k_m.gguf";
 const TOKENIZER: &str = "tokenizers/gemma3/tokenizer.json";
@@ -49,6 +51,8 @@ fn llama() -> Option<LlamaCppModel> {
                     .with_chat_template("gemma")
                     .with_threads(1)
                     .with_context_size(1024)
+                    .with_kv_cache(KvCache::F32)
+                    .with_flash_attention(FlashAttention::Disabled)
                     .build()
                     .expect("Gemma 3 loads with llama.cpp")
             })
@@ -227,6 +231,41 @@ fn the_ambres_dialogue_runs_on_both_backends() {
     let b = dialogue(&lv, scene, task, answer);
     eprintln!("candle:    {a:?}\nllama.cpp: {b:?}");
     assert_eq!(a[0], b[0], "turn 1 agrees");
+}
+
+/// Both backends on an F32 copy of the file (llama.cpp: F32 KV cache, no flash attention), so nothing is
+/// rounded to 8 bits: the logits agree to float32 rounding plus llama.cpp's GELU, which reads an F16 table
+/// (GGML_GELU_FP16) where candle computes the tanh approximation. See `smollm2.rs` for why the quantized
+/// file cannot show this.
+#[test]
+fn logits_match_llama_cpp_on_an_f32_copy() {
+    let (model, tokenizer) = (require_fixture!(GEMMA3), require_fixture!(TOKENIZER));
+    let dir = tempfile::tempdir().unwrap();
+    let copy = dir.path().join("gemma3-f32.gguf");
+    common::rewrite_gguf(&model, &copy, &|_, t| Some(t));
+    let candle = CandleBuilder::new(&copy)
+        .with_tokenizer(tokenizer)
+        .build()
+        .unwrap();
+    let llama = LlamaCppBuilder::new(&copy)
+        .with_chat_template("gemma")
+        .with_threads(1)
+        .with_context_size(1024)
+        .with_kv_cache(KvCache::F32)
+        .with_flash_attention(FlashAttention::Disabled)
+        .build()
+        .unwrap();
+    let mut worst = 0.0f32;
+    for (scene, task) in tabletop::tasks().into_iter().step_by(22) {
+        let messages = turn1(&scene, &task);
+        let (diff, spread) = common::largest_step_difference(&candle, &llama, &messages, 8);
+        eprintln!(
+            "{task:?}: largest logit difference over 8 steps {diff} (largest |logit| {spread})"
+        );
+        worst = worst.max(diff);
+    }
+    // Measured: at most 0.0079 (largest |logit| about 21); SmolLM2, which has no GELU: 4.6e-5.
+    assert!(worst < 0.03, "logits differ by {worst}");
 }
 
 /// Parity with llama.cpp on the same file over three of the 50 tasks (three scenes and templates):

@@ -8,8 +8,10 @@ use ambres_core::Error;
 use ambres_core::model::{ChatRequest, FinishReason, Message, TokenModel, TokenSession};
 use ambres_core::outputs::{AMBIGUITY_SCHEMA, AmbiguityVerdict, SchemaOutput, TaskObjects};
 use ambres_core::prompts;
-use ambres_llama_cpp::{LlamaCppBuilder, LlamaCppModel};
+use ambres_llama_cpp::{FlashAttention, KvCache, LlamaCppBuilder, LlamaCppModel};
 use ambres_test_support::require_fixture;
+
+mod common;
 
 const SMOLLM2: &str = "models/SmolLM2-135M-Instruct.Q4_1.gguf";
 
@@ -41,6 +43,8 @@ fn llama() -> Option<LlamaCppModel> {
                 LlamaCppBuilder::new(path)
                     .with_threads(2)
                     .with_context_size(2048)
+                    .with_kv_cache(KvCache::F32)
+                    .with_flash_attention(FlashAttention::Disabled)
                     .build()
                     .unwrap()
             })
@@ -149,6 +153,45 @@ fn first_step_logits_match_llama_cpp() {
     let diff = first_step_difference(&turn1);
     eprintln!("largest first-step logit difference candle vs llama.cpp: {diff}");
     assert!(diff < 1.0, "logits differ by {diff}");
+}
+
+/// Both backends on an F32 copy of the file, llama.cpp with an F32 KV cache and no flash attention: nothing
+/// is rounded to 8 bits or to F16 on either side, so the logits must agree to float32 rounding over the
+/// first greedy steps of three tasks. This is the parity of the two implementations (prompt tokens,
+/// positions, rotary layout, grouped-query attention, norms, cache), which the quantized file cannot show:
+/// there the 8-bit rounding of activations turns float noise into differences of up to ~1 (see
+/// `common/mod.rs`).
+#[test]
+fn logits_match_llama_cpp_on_an_f32_copy() {
+    let path = require_fixture!(SMOLLM2);
+    let dir = tempfile::tempdir().unwrap();
+    let copy = dir.path().join("smollm2-f32.gguf");
+    common::rewrite_gguf(&path, &copy, &|_, t| Some(t));
+    let candle = CandleBuilder::new(&copy)
+        .with_chat_template(LLAMA_CPP_CHATML)
+        .build()
+        .unwrap();
+    let llama = LlamaCppBuilder::new(&copy)
+        .with_threads(1)
+        .with_context_size(1024)
+        .with_kv_cache(KvCache::F32)
+        .with_flash_attention(FlashAttention::Disabled)
+        .build()
+        .unwrap();
+    let mut worst = 0.0f32;
+    for (scene, task) in ambres_test_support::tabletop::tasks()
+        .into_iter()
+        .step_by(22)
+    {
+        let messages = vec![ambres_test_support::tabletop::first_message(&scene, &task)];
+        let (diff, spread) = common::largest_step_difference(&candle, &llama, &messages, 8);
+        eprintln!(
+            "{task:?}: largest logit difference over 8 steps {diff} (largest |logit| {spread})"
+        );
+        worst = worst.max(diff);
+    }
+    // Measured: at most 4.6e-5 (largest |logit| about 31).
+    assert!(worst < 2e-4, "logits differ by {worst}");
 }
 
 #[test]

@@ -1,6 +1,6 @@
 //! candle against llama.cpp where no weight is quantized: the tiny random LLaVA text model (llama
 //! architecture, every weight F32). Both backends then compute the same arithmetic up to rounding (llama.cpp
-//! keeps its default KV cache), so their logits must agree to within a small fraction of their size, at the
+//! with an F32 KV cache and no flash attention, like candle), so their logits must agree to within a small fraction of their size, at the
 //! first step and after each accepted token. This checks what candle's quantized SmolLM2 cannot show exactly: the same
 //! prompt tokens, positions, rotary layout, attention mask, norms and cache handling as llama.cpp.
 //!
@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 
 use ambres_candle::CandleBuilder;
 use ambres_core::model::{Message, TokenModel, TokenSession};
-use ambres_llama_cpp::LlamaCppBuilder;
+use ambres_llama_cpp::{FlashAttention, KvCache, LlamaCppBuilder};
 use ambres_test_support::require_fixture;
 
 const TINY_TEXT: &str = "models/tiny-llava/tiny-llava-text.gguf";
@@ -55,6 +55,8 @@ fn logits_match_llama_cpp_step_by_step_on_an_f32_model() {
     let llama = LlamaCppBuilder::new(&path)
         .with_context_size(512)
         .with_threads(1)
+        .with_kv_cache(KvCache::F32)
+        .with_flash_attention(FlashAttention::Disabled)
         .build()
         .unwrap();
     // With a system message the GGUF's template (candle, minijinja) and llama.cpp's built-in ChatML render
@@ -82,9 +84,10 @@ fn logits_match_llama_cpp_step_by_step_on_an_f32_model() {
         let spread = x.iter().fold(0.0f32, |m, v| m.max(v.abs()));
         let diff = largest_difference(&x, &y);
         worst = worst.max(diff);
-        // Measured: at most 2.8e-4 of the largest logit over the 12 steps.
+        // Measured with llama.cpp's F32 KV cache and no flash attention: at most 2.3e-7 of the largest logit
+        // over the 12 steps (with its default F16 cache and flash attention: 2.8e-4).
         assert!(
-            diff < 1e-3 * spread.max(1.0),
+            diff < 1e-6 * spread.max(1.0),
             "step {step}: logits differ by {diff} (largest |logit| {spread})"
         );
         let next = argmax(&y);

@@ -40,7 +40,8 @@ mod vocab;
 
 pub use lora::parse_lora_arg;
 pub use model::{
-    DEFAULT_BATCH_SIZE, DEFAULT_CONTEXT_SIZE, LlamaCppBuilder, LlamaCppModel, media_marker_text,
+    DEFAULT_BATCH_SIZE, DEFAULT_CONTEXT_SIZE, FlashAttention, KvCache, LlamaCppBuilder,
+    LlamaCppModel, media_marker_text,
 };
 pub use runtime::shared_backend;
 pub use session::LlamaCppSession;

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 use ambres_core::Error;
 use ambres_core::decoding::Vocabulary;
 use ambres_core::model::{Capabilities, LocalVlm, Message, TokenModel};
-use llama_cpp_2::context::params::LlamaContextParams;
+use llama_cpp_2::context::params::{KvCacheType, LlamaContextParams};
 use llama_cpp_2::model::LlamaModel;
 use llama_cpp_2::model::params::LlamaModelParams;
 use llama_cpp_2::mtmd::{MtmdContext, MtmdContextParams};
@@ -24,6 +24,38 @@ use crate::vocab::vocabulary_of;
 pub const DEFAULT_CONTEXT_SIZE: u32 = 4096;
 /// Default batch size (tokens per `llama_decode` call while evaluating a prompt).
 pub const DEFAULT_BATCH_SIZE: u32 = 512;
+
+/// The number type llama.cpp stores the KV cache in ([`LlamaCppBuilder::with_kv_cache`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum KvCache {
+    /// Half precision (llama.cpp's default): half the memory of F32; keys and values are rounded to 11
+    /// significant bits as they are stored.
+    #[default]
+    F16,
+    /// Single precision: keys and values exactly as computed, twice the memory of F16. Only with
+    /// [`FlashAttention::Disabled`]: then the attention is F32 throughout, as candle's is. llama.cpp's
+    /// flash-attention graph casts F32 keys and values to F16 before its kernel, so with flash attention
+    /// this computes what [`KvCache::F16`] does.
+    F32,
+}
+
+/// Whether llama.cpp computes attention with its fused flash-attention kernel
+/// ([`LlamaCppBuilder::with_flash_attention`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum FlashAttention {
+    /// llama.cpp decides (its default): on where the device supports it, which includes every CPU. The
+    /// kernel reads F16 keys and values (an F32 cache is cast to F16 first); on the CPU its one-row kernel
+    /// (generation) also rounds the query to F16 and accumulates the weighted values in F16.
+    #[default]
+    Auto,
+    /// Always the fused kernel.
+    Enabled,
+    /// Separate matrix products and softmax (F32 scores and softmax; with an F16 cache the products round
+    /// the query and the attention weights to F16, with an F32 cache nothing is rounded).
+    Disabled,
+}
 
 /// Loads a GGUF model (and optionally an `mmproj` GGUF for images) with llama.cpp.
 ///
@@ -52,6 +84,8 @@ pub struct LlamaCppBuilder {
     chat_template: Option<String>,
     reuse_kv_cache: bool,
     loras: Vec<LoraSpec>,
+    kv_cache: KvCache,
+    flash_attention: FlashAttention,
 }
 
 impl LlamaCppBuilder {
@@ -67,7 +101,25 @@ impl LlamaCppBuilder {
             chat_template: None,
             reuse_kv_cache: true,
             loras: Vec::new(),
+            kv_cache: KvCache::default(),
+            flash_attention: FlashAttention::default(),
         }
+    }
+
+    /// The number type of the KV cache (keys and values alike). Default [`KvCache::F16`], llama.cpp's own
+    /// default. [`KvCache::F32`] doubles the cache's memory and, with [`FlashAttention::Disabled`] (it
+    /// has no effect with flash attention), makes the attention F32 like candle's: the setting for
+    /// comparing the two backends' numbers.
+    pub fn with_kv_cache(mut self, kv_cache: KvCache) -> Self {
+        self.kv_cache = kv_cache;
+        self
+    }
+
+    /// llama.cpp's flash-attention policy. Default [`FlashAttention::Auto`], llama.cpp's own default (on
+    /// for the CPU).
+    pub fn with_flash_attention(mut self, policy: FlashAttention) -> Self {
+        self.flash_attention = policy;
+        self
     }
 
     /// A multimodal projector GGUF (`mmproj-*.gguf`, architecture `clip`) for images through mtmd. Without
@@ -211,7 +263,10 @@ impl LlamaCppBuilder {
             .with_n_batch(batch_size)
             .with_n_ubatch(batch_size)
             .with_n_threads(threads)
-            .with_n_threads_batch(threads);
+            .with_n_threads_batch(threads)
+            .with_type_k(self.kv_cache.ggml_type())
+            .with_type_v(self.kv_cache.ggml_type())
+            .with_flash_attention_policy(self.flash_attention.llama_type());
         Ok(LlamaCppModel {
             inner: Arc::new(Shared {
                 cache: Mutex::new(None),
@@ -228,6 +283,26 @@ impl LlamaCppBuilder {
                 model,
             }),
         })
+    }
+}
+
+impl KvCache {
+    fn ggml_type(self) -> KvCacheType {
+        match self {
+            KvCache::F16 => KvCacheType::F16,
+            KvCache::F32 => KvCacheType::F32,
+        }
+    }
+}
+
+impl FlashAttention {
+    fn llama_type(self) -> llama_cpp_sys_2::llama_flash_attn_type {
+        use llama_cpp_sys_2 as sys;
+        match self {
+            FlashAttention::Auto => sys::LLAMA_FLASH_ATTN_TYPE_AUTO,
+            FlashAttention::Enabled => sys::LLAMA_FLASH_ATTN_TYPE_ENABLED,
+            FlashAttention::Disabled => sys::LLAMA_FLASH_ATTN_TYPE_DISABLED,
+        }
     }
 }
 

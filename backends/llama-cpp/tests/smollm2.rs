@@ -12,7 +12,7 @@ use ambres_core::outputs::{
 };
 use ambres_core::prompts;
 use ambres_core::scene::Observation;
-use ambres_llama_cpp::LlamaCppModel;
+use ambres_llama_cpp::{FlashAttention, KvCache, LlamaCppBuilder, LlamaCppModel};
 use ambres_test_support::{require_fixture, tabletop};
 use common::{SMOLLM2, assert_schema_valid, builder, load};
 
@@ -108,6 +108,68 @@ fn seeded_sampling_is_reproducible() {
         others.iter().any(|t| *t != a.text()),
         "six other seeds all gave {a:?}: the seed is not used"
     );
+}
+
+/// The KV cache type and flash-attention policy reach llama.cpp: the defaults are llama.cpp's (F16 cache,
+/// flash attention decided by llama.cpp, which turns it on for the CPU); with flash attention the cache
+/// type makes no difference, without it each type computes other numbers for the same model.
+#[test]
+fn kv_cache_type_and_flash_attention_are_llama_cpps_settings() {
+    let path = require_fixture!(SMOLLM2);
+    let messages = [Message::user(format!(
+        "Objects: red block, blue block, green bowl.\n{}",
+        prompts::task_text("Put the red block in the green bowl.")
+    ))];
+    let logits = |b: LlamaCppBuilder| {
+        let model = b.build().unwrap();
+        let mut session = model.start(&messages).unwrap();
+        session.logits().unwrap().to_vec()
+    };
+    let default = logits(builder(path.clone()));
+    let with = |kv, fa| {
+        logits(
+            builder(path.clone())
+                .with_kv_cache(kv)
+                .with_flash_attention(fa),
+        )
+    };
+    assert_eq!(
+        default,
+        with(KvCache::F16, FlashAttention::Auto),
+        "defaults: F16, Auto"
+    );
+    assert_eq!(
+        default,
+        with(KvCache::F16, FlashAttention::Enabled),
+        "Auto turns flash attention on for the CPU"
+    );
+    assert_eq!(
+        default,
+        with(KvCache::F32, FlashAttention::Enabled),
+        "flash attention casts an F32 cache to F16 (llama-graph.cpp)"
+    );
+    let f16_off = with(KvCache::F16, FlashAttention::Disabled);
+    let f32_off = with(KvCache::F32, FlashAttention::Disabled);
+    assert_ne!(
+        f16_off, f32_off,
+        "without flash attention the cache type counts"
+    );
+    for (name, other) in [
+        ("F16 without flash attention", &f16_off),
+        ("F32 without flash attention", &f32_off),
+    ] {
+        assert_ne!(&default, other, "{name} computes other numbers");
+        // The same model: SmolLM2 Q4_1 rounds activations to 8 bits, which turns rounding differences into
+        // logit differences of up to ~1 (measured 0.61 and 0.59; its top two here are closer than that),
+        // but not more.
+        let diff = default
+            .iter()
+            .zip(other)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        eprintln!("{name}: largest logit difference from the default {diff}");
+        assert!(diff < 2.0, "{name}: logits differ by {diff}");
+    }
 }
 
 #[test]

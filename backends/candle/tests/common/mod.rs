@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use ambres_core::model::{Message, TokenModel, TokenSession};
 use candle_core::quantized::{GgmlDType, QTensor, gguf_file};
 use candle_core::{Device, Tensor};
 
@@ -63,4 +64,32 @@ pub fn context_sensitive(name: &str, tensor: Tensor, names: [&str; 3]) -> Tensor
     } else {
         tensor
     }
+}
+
+/// The largest logit difference between two models over `steps` greedy steps from `messages` (both fed
+/// `b`'s most likely token), and the largest |logit| seen. Panics when the two prompts' lengths differ.
+pub fn largest_step_difference<A: TokenModel, B: TokenModel>(
+    a: &A,
+    b: &B,
+    messages: &[Message],
+    steps: usize,
+) -> (f32, f32) {
+    let (mut sa, mut sb) = (a.start(messages).unwrap(), b.start(messages).unwrap());
+    let (mut worst, mut spread) = (0.0f32, 0.0f32);
+    for _ in 0..steps {
+        let (x, y) = (sa.logits().unwrap().to_vec(), sb.logits().unwrap().to_vec());
+        let n = x.len().min(y.len());
+        let (x, y) = (&x[..n], &y[..n]);
+        spread = y.iter().fold(spread, |m, v| m.max(v.abs()));
+        worst = x
+            .iter()
+            .zip(y)
+            .fold(worst, |m, (p, q)| m.max((p - q).abs()));
+        let next = (0..n)
+            .max_by(|&i, &j| y[i].total_cmp(&y[j]).then(j.cmp(&i)))
+            .unwrap() as u32;
+        sa.accept(next).unwrap();
+        sb.accept(next).unwrap();
+    }
+    (worst, spread)
 }
