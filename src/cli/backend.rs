@@ -60,8 +60,8 @@ pub struct BackendArgs {
     #[arg(long, value_name = "FILE")]
     pub annotation: Option<PathBuf>,
 
-    /// llama-cpp, candle: the GGUF language model to run (candle also: a LLaVA-1.5 folder in the llava-hf
-    /// layout); ort: the model folder in the ONNX export layout (onnx/vision_encoder.onnx, embed_tokens.onnx,
+    /// llama-cpp, candle: the GGUF language model to run (candle also: a LLaVA-1.5 llava-hf or Qwen3-VL
+    /// folder); ort: the model folder in the ONNX export layout (onnx/vision_encoder.onnx, embed_tokens.onnx,
     /// decoder_model_merged.onnx, tokenizer.json, configs).
     #[cfg(any(feature = "llama-cpp", feature = "candle", feature = "ort"))]
     #[arg(long, value_name = "PATH")]
@@ -358,33 +358,47 @@ mod llama_cpp {
 mod candle {
     use std::sync::Arc;
 
-    use ambres::candle::{CandleBuilder, LlavaBuilder};
+    use ambres::candle::{CandleBuilder, LlavaBuilder, QwenVlBuilder, VlmFamily, vlm_family};
     use ambres::model::Vlm;
 
     use super::{BackendArgs, CliError};
 
-    /// A GGUF text model, or a LLaVA-1.5 llava-hf folder (`--model DIR`), loaded with candle, in core's
-    /// guided-decoding loop.
+    /// A GGUF text model, or a vision-language folder (`--model DIR`: LLaVA-1.5 in the llava-hf layout or
+    /// Qwen3-VL, by config.json's `model_type`), loaded with candle, in core's guided-decoding loop.
     pub fn build(args: &BackendArgs) -> Result<Arc<dyn Vlm>, CliError> {
         let model = args.model.as_ref().ok_or_else(|| {
             CliError::refused(ambres::Error::config(
                 "the candle backend needs --model FILE.gguf (and --tokenizer tokenizer.json for \
-                 SentencePiece models) or --model DIR, a LLaVA-1.5 folder in the llava-hf layout",
+                 SentencePiece models) or --model DIR, a LLaVA-1.5 (llava-hf) or Qwen3-VL folder",
             ))
         })?;
         if model.is_dir() {
             if args.tokenizer.is_some() {
                 return Err(CliError::refused(ambres::Error::config(
-                    "--tokenizer is for GGUF models; a llava-hf folder has its own tokenizer.json",
+                    "--tokenizer is for GGUF models; a model folder has its own tokenizer.json",
                 )));
             }
-            // Without --ctx the folder's max_position_embeddings is the context.
-            let mut builder = LlavaBuilder::new(model);
-            if let Some(ctx) = args.ctx {
-                builder = builder.with_context_size(ctx as usize);
-            }
-            let model = builder.build().map_err(CliError::refused)?;
-            return Ok(Arc::new(model.into_vlm()));
+            // The loader from config.json's model_type; without --ctx the folder's
+            // max_position_embeddings is the context.
+            let ctx = args.ctx.map(|c| c as usize);
+            return match vlm_family(model).map_err(CliError::refused)? {
+                VlmFamily::Qwen3Vl => {
+                    let mut builder = QwenVlBuilder::new(model);
+                    if let Some(ctx) = ctx {
+                        builder = builder.with_context_size(ctx);
+                    }
+                    let model = builder.build().map_err(CliError::refused)?;
+                    Ok(Arc::new(model.into_vlm()))
+                }
+                VlmFamily::Llava => {
+                    let mut builder = LlavaBuilder::new(model);
+                    if let Some(ctx) = ctx {
+                        builder = builder.with_context_size(ctx);
+                    }
+                    let model = builder.build().map_err(CliError::refused)?;
+                    Ok(Arc::new(model.into_vlm()))
+                }
+            };
         }
         // Without --ctx the builder's default (DEFAULT_CONTEXT_SIZE) is the context.
         let mut builder = CandleBuilder::new(model);

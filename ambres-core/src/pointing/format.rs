@@ -90,8 +90,19 @@ impl SmartResize {
     ///
     /// Errors ([`Error::Config`]): `min_pixels > max_pixels`, or `max_pixels` below one 28 × 28 cell.
     pub fn with_pixels(min_pixels: u64, max_pixels: u64) -> Result<Self> {
-        let factor = 28;
-        if min_pixels > max_pixels || max_pixels < u64::from(factor * factor) {
+        Self::with_factor(28, min_pixels, max_pixels)
+    }
+
+    /// The rule with another factor too: Qwen3-VL's processor rounds to multiples of 32 (16-pixel patches
+    /// merged 2 × 2).
+    ///
+    /// Errors ([`Error::Config`]): a zero factor, `min_pixels > max_pixels`, or `max_pixels` below one
+    /// `factor × factor` cell.
+    pub fn with_factor(factor: u32, min_pixels: u64, max_pixels: u64) -> Result<Self> {
+        if factor == 0 {
+            return Err(Error::config("smart resize: the factor must be at least 1"));
+        }
+        if min_pixels > max_pixels || max_pixels < u64::from(factor) * u64::from(factor) {
             return Err(Error::config(format!(
                 "smart resize: pixel limits {min_pixels}..={max_pixels} are empty or below one {factor}×{factor} cell"
             )));
@@ -101,6 +112,11 @@ impl SmartResize {
             min_pixels,
             max_pixels,
         })
+    }
+
+    /// The side every resized dimension is a multiple of.
+    pub fn factor(&self) -> u32 {
+        self.factor
     }
 
     /// The `(width, height)` the model sees for a `width × height` image.
@@ -772,6 +788,28 @@ mod tests {
         assert!(SmartResize::with_pixels(10, 5).is_err());
         assert!(SmartResize::with_pixels(1, 100).is_err());
         assert_eq!(QWEN25, PointingFormat::Qwen25Vl(SmartResize::default()));
+    }
+
+    #[test]
+    fn smart_resize_with_another_factor() {
+        // Qwen3-VL's 16-pixel patches merged 2 x 2: multiples of 32. 45 x 37 rounds to 32 x 32; 120 x 90
+        // rounds to 128 x 96 = 12288 > 4096 pixels, so both shrink by sqrt(10800 / 4096) and floor: 64 x 32.
+        let r = SmartResize::with_factor(32, 1024, 4096).unwrap();
+        assert_eq!(r.factor(), 32);
+        assert_eq!(r.resized(45, 37).unwrap(), (32, 32));
+        assert_eq!(r.resized(120, 90).unwrap(), (64, 32));
+        // 20 x 20 rounds to 32 x 32 = 1024 < 2048 pixels, so both grow by sqrt(2048 / 400) and ceil: 64 x 64.
+        let grow = SmartResize::with_factor(32, 2048, 4096).unwrap();
+        assert_eq!(grow.resized(20, 20).unwrap(), (64, 64));
+        assert_eq!(
+            SmartResize::with_factor(28, 3136, 16384 * 28 * 28).unwrap(),
+            SmartResize::default()
+        );
+        assert!(SmartResize::with_factor(0, 1, 100).is_err());
+        assert!(
+            SmartResize::with_factor(32, 1, 1000).is_err(),
+            "below one 32 x 32 cell"
+        );
     }
 
     #[test]

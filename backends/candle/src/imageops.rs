@@ -1,5 +1,6 @@
 //! Image resampling as PIL's `Image.resize` does it (what the Python references call: `transformers`' image
-//! processors, SAM's `ResizeLongestSide`): a separable convolution, horizontal pass then vertical, each
+//! processors, SAM's `ResizeLongestSide`): a separable convolution, horizontal pass then vertical (Pillow's
+//! order before 13.0, which runs the vertical pass first when the height shrinks much more than the width), each
 //! rounding to 8 bits, with the filter's support widened by the scale when shrinking (antialiasing) and 22-bit
 //! fixed-point weights. Reproducing it exactly makes preprocessed pixels bit-identical to the references'.
 

@@ -38,6 +38,14 @@
 //! does (PIL-exact resampling), encoded once per `Observation::id`, and their projected features take the
 //! place of the prompt's image token.
 //!
+//! ## Qwen3-VL (vision, pointing)
+//! [`QwenVlBuilder`] loads a Hugging Face Qwen3-VL folder (`Qwen3VLForConditionalGeneration` safetensors) as a
+//! [`QwenVlModel`] on this crate's own module: images preprocessed as `Qwen2VLImageProcessor` does
+//! (`smart_resize`, PIL-exact resampling, temporal patches), encoded once per `Observation::id` (merger and
+//! DeepStack features), spliced in at the `<|image_pad|>` token, with Qwen3-VL's 3-D rotary positions. Its
+//! name carries `qwen3-vl`, so core picks Qwen3-VL's pointing format. [`vlm_family`] reads a folder's
+//! `model_type` to choose between the two loaders.
+//!
 //! ## SAM (segmentation)
 //! [`SamBuilder`] loads a SAM (ViT) or MobileSAM (TinyViT) checkpoint in the official key naming (safetensors)
 //! as [`CandleSam`], an `ambres_core` `Segmenter`: labelled points and boxes in, scored masks out, the image
@@ -62,6 +70,7 @@ mod llama;
 mod llava;
 mod lora;
 mod model;
+mod qwen_vl;
 mod runtime;
 mod sam;
 mod session;
@@ -70,6 +79,10 @@ mod text;
 pub use candle_core::Device;
 pub use llava::{DEFAULT_IMAGE_CACHE, LlavaBuilder, LlavaModel, LlavaSession};
 pub use model::{CandleBuilder, CandleModel, DEFAULT_BATCH_SIZE, DEFAULT_CONTEXT_SIZE};
+pub use qwen_vl::{
+    DEFAULT_QWEN_IMAGE_CACHE, QwenVlBuilder, QwenVlModel, QwenVlSession, SUPPORTED_VLM_FAMILIES,
+    VlmFamily, vlm_family,
+};
 pub use sam::{CandleSam, DEFAULT_SAM_IMAGE_CACHE, SamBuilder};
 pub use session::CandleSession;
 pub use text::SUPPORTED_ARCHITECTURES;

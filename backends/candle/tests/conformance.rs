@@ -1,8 +1,9 @@
 //! The conformance kit over candle: SmolLM2-135M (Q4_1 GGUF, its own template and tokenizer), Gemma 3 270M
-//! (Q4_K_M GGUF, its tokenizer.json and chat template), the tiny random LLaVA text model (F32 GGUF), and the
-//! same tiny LLaVA as a llava-hf safetensors folder (vision). Each SmolLM2 and tiny-model property loads its
-//! model afresh; the Gemma 3 properties share one load (the kit's properties only start sessions, and a
-//! clone of a model is the same model). A missing fixture skips (fails under `AMBRES_REQUIRE_FIXTURES=1`).
+//! (Q4_K_M GGUF, its tokenizer.json and chat template), the tiny random LLaVA text model (F32 GGUF), the
+//! same tiny LLaVA as a llava-hf safetensors folder (vision), and the tiny random Qwen3-VL folder (vision).
+//! Each SmolLM2 and tiny-model property loads its model afresh; the Gemma 3 properties share one load (the
+//! kit's properties only start sessions, and a clone of a model is the same model). A missing fixture skips
+//! (fails under `AMBRES_REQUIRE_FIXTURES=1`).
 
 use ambres_candle::{CandleBuilder, CandleModel};
 
@@ -60,6 +61,19 @@ mod tiny_llava_hf {
             ambres_candle::LlavaBuilder::new(dir)
                 .build()
                 .expect("the tiny llava-hf folder loads"),
+        )
+    }
+
+    ambres_test_support::token_model_conformance!(make);
+}
+
+mod tiny_qwen3_vl {
+    fn make() -> Option<ambres_candle::QwenVlModel> {
+        let dir = ambres_test_support::fixture("models/tiny-qwen3-vl/tiny-qwen3-vl")?;
+        Some(
+            ambres_candle::QwenVlBuilder::new(dir)
+                .build()
+                .expect("the tiny Qwen3-VL folder loads"),
         )
     }
 

@@ -1,7 +1,7 @@
 //! LLaVA-1.5 from a Hugging Face (llava-hf) safetensors folder: [`LlavaBuilder`] → [`LlavaModel`].
 
-mod config;
-mod preprocess;
+pub(crate) mod config;
+pub(crate) mod preprocess;
 mod session;
 mod vision;
 
@@ -240,7 +240,7 @@ impl LlavaBuilder {
 }
 
 /// The text of a special token in `tokenizer_config.json` (a string or an `{content}` object).
-fn special_token_text(tokenizer_config: &Value, key: &str) -> Option<String> {
+pub(crate) fn special_token_text(tokenizer_config: &Value, key: &str) -> Option<String> {
     match tokenizer_config.get(key)? {
         Value::String(s) => Some(s.clone()),
         Value::Object(o) => o.get("content").and_then(Value::as_str).map(str::to_owned),

@@ -59,7 +59,12 @@ fn positive(path: &Path, key: &str, v: Option<&Value>) -> Result<u32, Error> {
         .ok_or_else(|| Error::model_file(path, format!("`{key}` must be a positive integer")))
 }
 
-fn three(path: &Path, key: &str, v: Option<&Value>, default: [f32; 3]) -> Result<[f32; 3], Error> {
+pub(crate) fn three(
+    path: &Path,
+    key: &str,
+    v: Option<&Value>,
+    default: [f32; 3],
+) -> Result<[f32; 3], Error> {
     let Some(v) = v.filter(|v| !v.is_null()) else {
         return Ok(default);
     };
