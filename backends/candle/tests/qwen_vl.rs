@@ -127,6 +127,7 @@ fn logits_features_and_positions_match_the_numpy_implementation() {
     let want = read("features");
     assert_eq!(features.len(), want.len(), "12 merged patches of width 64");
     let diff = largest_difference(&features, &want);
+    eprintln!("largest image-feature difference from the numpy implementation: {diff}");
     assert!(diff < 1e-4, "image features differ by {diff}");
     let mut session = model.start(&messages).unwrap();
     let logits = session.logits().unwrap();
@@ -134,6 +135,7 @@ fn logits_features_and_positions_match_the_numpy_implementation() {
     // The head has padding rows past the tokenizer's ids, which the session leaves out.
     assert_eq!(logits.len(), 151_669);
     let diff = largest_difference(logits, &want[..logits.len()]);
+    eprintln!("largest logit difference from the numpy implementation: {diff}");
     assert!(
         diff < 2e-3,
         "logits differ by {diff} (spread {})",
@@ -383,7 +385,8 @@ fn bad_folders_are_typed_errors_that_name_the_problem() {
     assert!(model_file(&err), "{err:?}");
 
     type Edit = fn(&mut serde_json::Value);
-    let cases: [(Edit, fn(&Error) -> bool, &str); 11] = [
+    type Kind = fn(&Error) -> bool;
+    let cases: [(Edit, Kind, &str); 11] = [
         (
             |j| j["model_type"] = "llava".into(),
             unsupported,

@@ -23,9 +23,9 @@ use crate::imageops::{Filter, resample};
 pub(crate) const MAX_RESIZED_PIXELS: u64 = 1 << 24;
 /// OpenAI CLIP's mean and std (`CLIPImageProcessor`'s defaults), written as published.
 #[allow(clippy::excessive_precision)]
-const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
+pub(crate) const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
 #[allow(clippy::excessive_precision)]
-const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
+pub(crate) const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
 
 /// How the image is resized before the crop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

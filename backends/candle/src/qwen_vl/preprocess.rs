@@ -12,11 +12,7 @@ use serde_json::Value;
 use super::config::VisionConfig;
 use crate::imageops::{Filter, resample};
 use crate::llava::config::{Keys, read_json};
-use crate::llava::preprocess::three;
-
-/// `Qwen2VLImageProcessor`'s default mean and std (OpenAI CLIP's); Qwen3-VL's config sets 0.5.
-const DEFAULT_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
-const DEFAULT_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
+use crate::llava::preprocess::{CLIP_MEAN, CLIP_STD, three};
 
 /// One preprocessed image: `pixel_values` `[patches, channels * temporal * patch * patch]` and its grid.
 #[derive(Clone, Debug, PartialEq)]
@@ -110,8 +106,9 @@ impl Preprocess {
             None
         };
         let normalize = if keys.bool_or("do_normalize", true)? {
-            let mean = three(&path, "image_mean", keys.get("image_mean"), DEFAULT_MEAN)?;
-            let std = three(&path, "image_std", keys.get("image_std"), DEFAULT_STD)?;
+            // `Qwen2VLImageProcessor`'s defaults are OpenAI CLIP's; Qwen3-VL's config sets 0.5.
+            let mean = three(&path, "image_mean", keys.get("image_mean"), CLIP_MEAN)?;
+            let std = three(&path, "image_std", keys.get("image_std"), CLIP_STD)?;
             if std.contains(&0.0) {
                 return Err(Error::model_file(&path, "`image_std` must not hold a zero"));
             }
