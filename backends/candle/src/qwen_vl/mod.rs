@@ -14,7 +14,7 @@ mod vision;
 use std::collections::HashMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use ambres_core::Error;
 use ambres_core::decoding::Vocabulary;
@@ -28,16 +28,14 @@ use tokenizers::Tokenizer;
 
 use crate::llava::config::{Keys, read_json, weight_files};
 use crate::llava::special_token_text;
-use crate::model::{DEFAULT_BATCH_SIZE, MAX_SNAPSHOTS};
-use crate::runtime::candle_error;
+use crate::model::DEFAULT_BATCH_SIZE;
+use crate::runtime::{Snapshots, candle_error};
 use config::QwenVlConfig;
 use preprocess::Preprocess;
 pub use session::QwenVlSession;
-use session::{Snapshot, rotary_positions};
+use session::{QwenState, rotary_positions};
 use text::TextModel;
 use vision::{Encoded, VisionTower};
-
-pub(crate) const KEPT_SEQUENCES: usize = MAX_SNAPSHOTS;
 
 /// The `model_type`s of the vision-language folders this backend loads, with their loaders.
 pub const SUPPORTED_VLM_FAMILIES: &[&str] = &["llava (LlavaBuilder)", "qwen3_vl (QwenVlBuilder)"];
@@ -278,10 +276,9 @@ impl QwenVlBuilder {
                 pad_text,
                 tokenizer,
                 encodings: EmbeddingCache::new(self.image_cache),
-                snapshots: Mutex::new(Vec::new()),
+                snapshots: Snapshots::new(self.reuse_kv_cache),
                 context_size,
                 batch_size: self.batch_size,
-                reuse_kv_cache: self.reuse_kv_cache,
                 device: self.device,
             }),
         })
@@ -306,10 +303,9 @@ pub(crate) struct QwenVlShared {
     /// Image encodings by `Observation::id`.
     pub(crate) encodings: EmbeddingCache<Encoded>,
     /// Sequences evaluated by earlier sessions, most recent first.
-    pub(crate) snapshots: Mutex<Vec<Snapshot>>,
+    pub(crate) snapshots: Snapshots<QwenState>,
     pub(crate) context_size: usize,
     pub(crate) batch_size: usize,
-    pub(crate) reuse_kv_cache: bool,
     pub(crate) device: Device,
 }
 
@@ -453,9 +449,7 @@ impl QwenVlModel {
 
     /// Forgets the kept sequences (not the image encodings).
     pub fn clear_cache(&self) {
-        if let Ok(mut snapshots) = self.inner.snapshots.lock() {
-            snapshots.clear();
-        }
+        self.inner.snapshots.clear();
     }
 }
 

@@ -5,23 +5,20 @@
 use std::sync::Arc;
 
 use ambres_core::Error;
-use ambres_core::model::{Message, PrefixItem as Item, PrefixReuse, TokenSession};
+use ambres_core::model::{Message, PrefixItem as Item, TokenSession};
 use ambres_core::scene::Observation;
 use candle_core::{DType, Tensor};
 
+use super::QwenVlShared;
 use super::text::KvCache;
 use super::vision::Encoded;
-use super::{KEPT_SEQUENCES, QwenVlShared};
 use crate::runtime::{BACKEND, candle_error};
 
-/// An evaluated sequence: its items, the cache holding it, the next rotary position and the logits after
-/// the last position.
-pub(crate) struct Snapshot {
-    items: Vec<Item>,
-    positions: usize,
-    next: u32,
+/// What a kept sequence holds besides its items and logits: the cache and the next rotary position.
+#[derive(Clone)]
+pub(crate) struct QwenState {
     cache: KvCache,
-    logits: Vec<f32>,
+    next: u32,
 }
 
 /// One generation on a [`QwenVlModel`](super::QwenVlModel): created by `TokenModel::start`, driven by
@@ -150,23 +147,17 @@ impl QwenVlSession {
                 shared.context_size
             )));
         }
-        let kept = if shared.reuse_kv_cache {
-            shared.snapshots.lock().ok().and_then(|mut snapshots| {
-                let best = snapshots
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, s)| PrefixReuse::plan(&s.items, &items).keep() == s.items.len())
-                    .max_by_key(|(_, s)| s.items.len())
-                    .map(|(i, _)| i)?;
-                Some(snapshots.remove(best))
-            })
-        } else {
-            None
-        };
-        let (cache, done, positions, next, logits) = match kept {
-            Some(s) => (s.cache, s.items, s.positions, s.next, s.logits),
-            None => (shared.text.new_cache(), Vec::new(), 0, 0, Vec::new()),
-        };
+        let (cache, done, positions, next, logits) =
+            match shared.snapshots.take_longest_prefix(&items) {
+                Some((plan, kept)) => (
+                    kept.state.cache,
+                    kept.items,
+                    plan.positions() as usize,
+                    kept.state.next,
+                    kept.logits,
+                ),
+                None => (shared.text.new_cache(), Vec::new(), 0, 0, Vec::new()),
+            };
         let keep = done.len();
         let images_kept = done
             .iter()
@@ -320,23 +311,14 @@ impl QwenVlSession {
 
     /// Offers the current sequence to later sessions.
     fn keep(&self) {
-        if !self.shared.reuse_kv_cache {
-            return;
-        }
-        let Some(cache) = &self.cache else { return };
-        if let Ok(mut snapshots) = self.shared.snapshots.lock() {
-            snapshots.retain(|s| s.items != self.items);
-            snapshots.insert(
-                0,
-                Snapshot {
-                    items: self.items.clone(),
-                    positions: self.positions,
-                    next: self.next,
-                    cache: cache.clone(),
-                    logits: self.logits.clone(),
-                },
-            );
-            snapshots.truncate(KEPT_SEQUENCES);
+        if let Some(cache) = &self.cache {
+            let state = QwenState {
+                cache: cache.clone(),
+                next: self.next,
+            };
+            self.shared
+                .snapshots
+                .keep(self.items.iter().copied(), &state, &self.logits);
         }
     }
 }
