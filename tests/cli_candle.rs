@@ -9,7 +9,7 @@ mod common;
 use std::path::Path;
 
 use ambres_test_support::require_fixture;
-use common::{Refusal, ambres, assert_random_dialogue_ran, assert_refused, demo_masks};
+use common::{Refusal, ambres, assert_random_dialogue_ran, assert_refused, demo_masks, stderr};
 
 const LLAVA: &str = "models/tiny-llava/tiny-llava-hf";
 const IMAGE: &str = "models/tiny-llava/preprocess-input.png";

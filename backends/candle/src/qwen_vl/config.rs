@@ -8,7 +8,8 @@ use ambres_core::Error;
 use candle_nn::Activation;
 use serde_json::Value;
 
-use crate::llava::config::{Keys, read_json};
+use crate::llava::config::Keys;
+use ambres_core::model::read_folder_json as read_json;
 
 /// The vision tower's settings (`vision_config`).
 #[derive(Clone, Debug)]

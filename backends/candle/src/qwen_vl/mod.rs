@@ -26,10 +26,11 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use tokenizers::Tokenizer;
 
-use crate::llava::config::{Keys, read_json, weight_files};
+use crate::llava::config::{Keys, weight_files};
 use crate::llava::special_token_text;
 use crate::model::DEFAULT_BATCH_SIZE;
 use crate::runtime::{Snapshots, candle_error};
+use ambres_core::model::read_folder_json as read_json;
 use config::QwenVlConfig;
 use preprocess::Preprocess;
 pub use session::QwenVlSession;

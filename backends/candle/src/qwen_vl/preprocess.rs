@@ -11,8 +11,9 @@ use serde_json::Value;
 
 use super::config::VisionConfig;
 use crate::imageops::{Filter, resample};
-use crate::llava::config::{Keys, read_json};
+use crate::llava::config::Keys;
 use crate::llava::preprocess::{CLIP_MEAN, CLIP_STD, three};
+use ambres_core::model::read_folder_json as read_json;
 
 /// One preprocessed image: `pixel_values` `[patches, channels * temporal * patch * patch]` and its grid.
 #[derive(Clone, Debug, PartialEq)]
