@@ -592,7 +592,14 @@ impl Terms {
             HirKind::Look(_) => return Err(Unparsed::Syntax),
             HirKind::Repetition(repetition) => {
                 let body = self.hir_term(&repetition.sub, max_bytes)?;
-                self.repeat(body, repetition.min, repetition.max.unwrap_or(UNBOUNDED))
+                // `UNBOUNDED` means no upper bound here: an exact count of `u32::MAX` is left to
+                // the NFA (whose size limit refuses it) rather than read as unbounded.
+                let max = match repetition.max {
+                    None => UNBOUNDED,
+                    Some(UNBOUNDED) => return Err(Unparsed::Syntax),
+                    Some(max) => max,
+                };
+                self.repeat(body, repetition.min, max)
             }
             HirKind::Capture(capture) => self.hir_term(&capture.sub, max_bytes)?,
             HirKind::Concat(items) => {
@@ -924,7 +931,10 @@ impl Parser<'_> {
         loop {
             let c = self.peek().ok_or(Unparsed::Syntax)?;
             match c {
-                ']' if !first => {
+                // A leading `]` is a literal to `regex-syntax` (and makes a following `-` literal):
+                // it decides that form.
+                ']' if first => return Err(Unparsed::Syntax),
+                ']' => {
                     self.pos += 1;
                     break;
                 }
@@ -947,6 +957,11 @@ impl Parser<'_> {
             };
             if self.peek_byte(0) == Some(b'-') && self.peek_byte(1).is_some_and(|b| b != b']') {
                 self.pos += 1;
+                // `[!--]` is a class difference to `regex-syntax`, not the range `!`..`-`; a range
+                // ending in `[`, `&` or `~` may start a nested class or an operator: it decides those.
+                if matches!(self.peek_byte(0), Some(b'-' | b'[' | b'&' | b'~')) {
+                    return Err(Unparsed::Syntax);
+                }
                 let Atom::Char(end) = self.class_atom()? else {
                     return Err(Unparsed::Syntax);
                 };
@@ -1004,6 +1019,66 @@ mod tests {
             }
         }
         terms.nullable(at)
+    }
+
+    /// Every bracketed class of up to four members from characters with a meaning in classes (`-`,
+    /// `]`, `^`, `[`, `&`, `~`, `\\`) that the own parser reads means what `regex-syntax` makes of it
+    /// (`[!--]` is a class difference there and `[]-z]` a leading literal `]`: both once read wrongly).
+    #[test]
+    fn own_class_parser_agrees_with_regex_syntax() {
+        const ALPHABET: [char; 10] = ['!', '-', ']', 'a', 'z', '^', '[', '&', '~', '\\'];
+        let texts: Vec<Vec<u8>> = b"!\"&-]^[az~\\m0"
+            .iter()
+            .map(|&b| vec![b])
+            .chain([Vec::new(), b"a-".to_vec()])
+            .collect();
+        let mut bodies = vec![String::new()];
+        let mut read = 0;
+        for _ in 0..4 {
+            bodies = bodies
+                .iter()
+                .flat_map(|body| ALPHABET.iter().map(move |&c| format!("{body}{c}")))
+                .collect();
+            for body in &bodies {
+                let pattern = format!("[{body}]");
+                let Ok(hir) = regex_syntax::parse(&pattern) else {
+                    continue;
+                };
+                let mut own = Terms::new();
+                let mut parser = Parser {
+                    text: &pattern,
+                    pos: 0,
+                    terms: &mut own,
+                    max_bytes: usize::MAX,
+                };
+                let own_root = match parser.alternation(0) {
+                    Ok(root) if parser.pos == pattern.len() => root,
+                    _ => continue,
+                };
+                read += 1;
+                let mut general = Terms::new();
+                let general_root = general.hir_term(&hir, usize::MAX).unwrap();
+                for text in &texts {
+                    assert_eq!(
+                        matches(&mut own, own_root, text),
+                        matches(&mut general, general_root, text),
+                        "{pattern} on {:?}",
+                        String::from_utf8_lossy(text)
+                    );
+                }
+            }
+        }
+        assert!(read > 1000, "the own parser read only {read} classes");
+    }
+
+    /// A count of `u32::MAX` is a count, not "unbounded": such a repetition is not read as terms.
+    #[test]
+    fn a_count_of_u32_max_is_not_unbounded() {
+        let hir = regex_syntax::parse("a{4294967295}").unwrap();
+        assert!(matches!(
+            Terms::new().hir_term(&hir, usize::MAX),
+            Err(Unparsed::Syntax)
+        ));
     }
 
     /// The own parser and the `Hir` conversion give the same root term (hash-consing makes equal
@@ -1081,7 +1156,7 @@ mod tests {
     fn byte_classes_split_at_every_boundary() {
         let (terms, root) = parse("[a-c]x|b");
         let (classes, count) = terms.byte_classes(root);
-        assert_eq!(classes[b'a' as usize], classes[b'a' as usize]);
+        assert_eq!(classes[b'd' as usize], classes[b'w' as usize]);
         assert_ne!(classes[b'a' as usize], classes[b'b' as usize]);
         assert_ne!(classes[b'b' as usize], classes[b'c' as usize]);
         assert_ne!(classes[b'c' as usize], classes[b'd' as usize]);
