@@ -3,6 +3,7 @@
 //! image positions' hidden states after the first layers. The KV cache is a value a session owns (cloning
 //! it is cheap: tensors are shared), so sessions can keep and continue sequences.
 
+use crate::kv_cache::KvCache as LayerCache;
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::rotary_emb::rope;
 use candle_nn::{
@@ -49,7 +50,8 @@ impl Layer {
 /// The keys and values of every layer so far (`[1, kv_heads, positions, head_dim]` each).
 #[derive(Clone, Default)]
 pub(crate) struct KvCache {
-    layers: Vec<Option<(Tensor, Tensor)>>,
+    /// Keys and values per layer, grown in place (shared by kept sequences).
+    layers: Vec<(LayerCache, LayerCache)>,
 }
 
 pub(crate) struct TextModel {
@@ -109,7 +111,7 @@ impl TextModel {
 
     pub(crate) fn new_cache(&self) -> KvCache {
         KvCache {
-            layers: vec![None; self.layers.len()],
+            layers: vec![Default::default(); self.layers.len()],
         }
     }
 
@@ -136,11 +138,7 @@ impl TextModel {
         let seq = xs.dim(0)?;
         let (heads, kv_heads, hd) = (self.cfg.heads, self.cfg.kv_heads, self.cfg.head_dim);
         let (cos, sin) = self.rotary(positions, device)?;
-        let past = cache
-            .layers
-            .first()
-            .and_then(|l| l.as_ref())
-            .map_or(Ok(0), |(k, _)| k.dim(2))?;
+        let past = cache.layers.first().map_or(0, |(k, _)| k.len());
         let mask = if seq > 1 {
             let mask: Vec<f32> = (0..seq)
                 .flat_map(|i| {
@@ -160,11 +158,8 @@ impl TextModel {
             let v = split(layer.v.forward(&normed)?, kv_heads)?.contiguous()?;
             let q = rope(&q.contiguous()?, &cos, &sin)?;
             let k = rope(&k.contiguous()?, &cos, &sin)?;
-            let (k, v) = match &cache.layers[i] {
-                Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2)?, Tensor::cat(&[pv, &v], 2)?),
-                None => (k, v),
-            };
-            cache.layers[i] = Some((k.clone(), v.clone()));
+            let (keys, values) = &mut cache.layers[i];
+            let (k, v) = (keys.append(&k)?, values.append(&v)?);
             let rep = heads / kv_heads;
             let k = candle_transformers::utils::repeat_kv(k, rep)?.contiguous()?;
             let v = candle_transformers::utils::repeat_kv(v, rep)?.contiguous()?;
