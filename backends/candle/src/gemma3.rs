@@ -25,7 +25,7 @@ use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 use candle_transformers::quantized_nn::RmsNorm;
 
 use crate::kernels::QLinear;
-use crate::kv_cache::KvCache;
+use crate::kv_cache::{KvCache, check_positions};
 
 /// Every `SLIDING_WINDOW_PATTERN`-th layer attends globally (Gemma 3; llama.cpp uses the same).
 const SLIDING_WINDOW_PATTERN: usize = 6;
@@ -237,17 +237,12 @@ impl Gemma3 {
     /// cache holds (0 starts over), and returns the logits of the last position (batch, vocabulary).
     pub(crate) fn forward(&mut self, tokens: &Tensor, position: usize) -> Result<Tensor> {
         let (batch, length) = tokens.dims2()?;
-        if length == 0 || position + length > self.max_positions {
-            candle_core::bail!(
-                "positions {position}..{} are outside 1..={}",
-                position + length,
-                self.max_positions
-            );
-        }
-        let cached = self.layers[0].keys.len();
-        if position != 0 && position != cached {
-            candle_core::bail!("position {position} does not follow the {cached} cached positions");
-        }
+        check_positions(
+            position,
+            length,
+            self.layers[0].keys.len(),
+            self.max_positions,
+        )?;
         let device = tokens.device();
         let embedded = self.embeddings.embedding(&tokens.flatten_all()?)?;
         let mut x = (embedded.reshape((batch, length, ()))? * self.embedding_scale)?;

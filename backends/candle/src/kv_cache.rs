@@ -78,6 +78,25 @@ impl KvCache {
     }
 }
 
+/// Checks that a forward pass of `length` positions from `position` on may run: it evaluates at least one
+/// position, ends within the `max_positions` the model has rotary tables for, and either starts over
+/// (`position` 0) or continues right after the `cached` positions the cache holds.
+pub(crate) fn check_positions(
+    position: usize,
+    length: usize,
+    cached: usize,
+    max_positions: usize,
+) -> Result<()> {
+    let end = position.saturating_add(length);
+    if length == 0 || end > max_positions {
+        candle_core::bail!("positions {position}..{end} are outside 1..={max_positions}");
+    }
+    if position != 0 && position != cached {
+        candle_core::bail!("position {position} does not follow the {cached} cached positions");
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -124,5 +143,31 @@ mod tests {
         let mut from_snapshot = snapshot;
         let view = from_snapshot.append(&step(5.0, 1)).unwrap();
         assert_eq!(positions(&view), [1.0, 1.0, 5.0]);
+    }
+
+    #[test]
+    fn a_forward_pass_starts_over_or_continues_the_cache_within_the_tables() {
+        assert!(check_positions(0, 3, 0, 8).is_ok());
+        assert!(
+            check_positions(0, 8, 5, 8).is_ok(),
+            "position 0 starts over"
+        );
+        assert!(check_positions(5, 3, 5, 8).is_ok());
+        let empty = check_positions(2, 0, 2, 8).unwrap_err().to_string();
+        assert!(
+            empty.contains("positions 2..2 are outside 1..=8"),
+            "{empty}"
+        );
+        let past = check_positions(5, 4, 5, 8).unwrap_err().to_string();
+        assert!(past.contains("positions 5..9 are outside 1..=8"), "{past}");
+        let gap = check_positions(4, 1, 5, 8).unwrap_err().to_string();
+        assert!(
+            gap.contains("position 4 does not follow the 5 cached positions"),
+            "{gap}"
+        );
+        let huge = check_positions(usize::MAX, 2, 0, 8)
+            .unwrap_err()
+            .to_string();
+        assert!(huge.contains("are outside"), "{huge}");
     }
 }

@@ -18,7 +18,7 @@ use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 use candle_transformers::quantized_nn::RmsNorm;
 
 use crate::kernels::QLinear;
-use crate::kv_cache::KvCache;
+use crate::kv_cache::{KvCache, check_positions};
 
 /// Rotary base when the GGUF has no `llama.rope.freq_base` (as `quantized_llama`).
 const DEFAULT_ROPE_BASE: f32 = 10_000.0;
@@ -154,17 +154,12 @@ impl Llama {
     /// cache holds (0 starts over), and returns the logits of the last position (batch, vocabulary).
     pub(crate) fn forward(&mut self, tokens: &Tensor, position: usize) -> Result<Tensor> {
         let (batch, length) = tokens.dims2()?;
-        if length == 0 || position + length > self.max_positions {
-            candle_core::bail!(
-                "positions {position}..{} are outside 1..={}",
-                position + length,
-                self.max_positions
-            );
-        }
-        let cached = self.layers[0].keys.len();
-        if position != 0 && position != cached {
-            candle_core::bail!("position {position} does not follow the {cached} cached positions");
-        }
+        check_positions(
+            position,
+            length,
+            self.layers[0].keys.len(),
+            self.max_positions,
+        )?;
         let mask = if length > 1 {
             Some(candle_transformers::utils::build_causal_mask(
                 length,
