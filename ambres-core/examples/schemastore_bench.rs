@@ -9,7 +9,8 @@
 //! on a visited one, the index memory after the walks, and the three compile-time blow-ups of issue 14.
 //!
 //! Run: `cargo run --release -p ambres-bench --example schemastore_bench` (`-- --stride N` for one schema
-//! in N, `-- --blow-ups` for the blow-ups alone, `-- --refusals` for schema → regex alone with each refusal's error). Needs `bash scripts/fixtures.sh` (tokenizer, converted instances) and the corpus at
+//! in N, `-- --blow-ups` for the blow-ups alone, `-- --refusals` for schema → regex alone with each refusal's error, `-- --first-masks` for the time to
+//! first mask alone, by phase, with the slowest schemas, `-- --first-masks --only NAME` for one schema). Needs `bash scripts/fixtures.sh` (tokenizer, converted instances) and the corpus at
 //! `../shared/schemastore`; llguidance comes from `$AMBRES_CACHE/llguidance-venv` (`python3 -m venv` it and
 //! `pip install llguidance`), skipped when absent. Labels are the `jsonschema` crate's.
 
@@ -109,6 +110,9 @@ fn main() -> BoxResult<()> {
     }
     if args.iter().any(|a| a == "--refusals") {
         return refusals(&corpus, stride, &options);
+    }
+    if args.iter().any(|a| a == "--first-masks") {
+        return first_masks(&corpus, stride, &vocabulary, &options);
     }
     println!(
         "SchemaStore corpus, Qwen3 vocabulary ({} tokens), one schema in {stride}",
@@ -324,6 +328,103 @@ fn refusals(corpus: &Corpus, stride: usize, options: &CompileOptions) -> BoxResu
     by_count.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
     for (reason, n) in by_count {
         println!("  {n:4} {reason}");
+    }
+    Ok(())
+}
+
+/// Time to first mask alone (no instance walks), split into its phases, with the slowest schemas listed:
+/// for profiling (`perf record` on this mode sees only index builds and the jsonschema oracle's setup).
+fn first_masks(
+    corpus: &Corpus,
+    stride: usize,
+    vocabulary: &Arc<Vocabulary>,
+    options: &CompileOptions,
+) -> BoxResult<()> {
+    // The vocabulary's tries are built by its first index: not part of any schema's time.
+    let _ = TokenIndex::build(
+        &Constraint::JsonSchema(json!({"type": "boolean"})),
+        vocabulary,
+        options,
+    );
+    // `--only NAME`: that schema alone (for a profile of one).
+    let args: Vec<String> = std::env::args().collect();
+    let only = args
+        .iter()
+        .position(|a| a == "--only")
+        .and_then(|i| args.get(i + 1));
+    // (name, first mask, schema → regex, regex → automaton, regex bytes).
+    let mut rows: Vec<(String, Duration, f64, f64, usize)> = Vec::new();
+    for name in corpus.names().into_iter().step_by(stride) {
+        if only.is_some_and(|only| *only != name) {
+            continue;
+        }
+        let Ok(case) = corpus.case(&name) else {
+            continue;
+        };
+        let case_options = schemastore::options_for(&case, options);
+        let t = Instant::now();
+        let Ok(index) = TokenIndex::build(
+            &Constraint::JsonSchema(case.schema.clone()),
+            vocabulary,
+            &case_options,
+        ) else {
+            continue;
+        };
+        let index = Arc::new(index);
+        std::hint::black_box(Guide::new(Arc::clone(&index)).mask());
+        let elapsed = t.elapsed();
+        let stats = index.stats();
+        rows.push((
+            name,
+            elapsed,
+            stats.regex_ms,
+            stats.automaton_ms,
+            stats.regex_bytes,
+        ));
+    }
+    let ms = |d: Duration| d.as_secs_f64() * 1000.0;
+    let quantiles = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let q = |q: f64| {
+            v.get(((q / 100.0) * v.len().saturating_sub(1) as f64).round() as usize)
+                .copied()
+                .unwrap_or(0.0)
+        };
+        format!(
+            "p50 {:.2} p90 {:.2} p99 {:.2} max {:.2} ms",
+            q(50.0),
+            q(90.0),
+            q(99.0),
+            q(100.0)
+        )
+    };
+    println!("{} schemas compiled (one in {stride})", rows.len());
+    println!(
+        "first mask: {}",
+        quantiles(rows.iter().map(|r| ms(r.1)).collect())
+    );
+    println!(
+        "  schema → regex: {}",
+        quantiles(rows.iter().map(|r| r.2).collect())
+    );
+    println!(
+        "  regex → automaton: {}",
+        quantiles(rows.iter().map(|r| r.3).collect())
+    );
+    println!(
+        "  first trie walk and the rest: {}",
+        quantiles(rows.iter().map(|r| ms(r.1) - r.2 - r.3).collect())
+    );
+    rows.sort_by_key(|row| std::cmp::Reverse(row.1));
+    println!(
+        "slowest: first mask = schema → regex + regex → automaton + the rest (ms), regex bytes"
+    );
+    for (name, first, regex, automaton, bytes) in rows.iter().take(15) {
+        println!(
+            "  {name}: {:.1} = {regex:.1} + {automaton:.1} + {:.1}, {bytes}",
+            ms(*first),
+            ms(*first) - regex - automaton
+        );
     }
     Ok(())
 }

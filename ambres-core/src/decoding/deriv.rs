@@ -121,9 +121,15 @@ pub(crate) struct Terms {
     terms: Vec<Term>,
     info: Vec<Info>,
     ids: TermMap<Term, TermId>,
-    /// Bytes held (estimated: both copies of each term, its info and the map's overhead).
-    bytes: usize,
+    /// Derivatives computed so far: (term, byte) → term.
+    derivatives: TermMap<(TermId, u8), TermId>,
+    /// Heap bytes of the terms' own payloads (literal bytes, alternation items), both copies (the arena's
+    /// and the map key's), with the allocator's per-block overhead.
+    payload_bytes: usize,
 }
+
+/// What the allocator adds to each heap block (header and rounding), estimated.
+const HEAP_BLOCK_OVERHEAD: usize = 16;
 
 impl Terms {
     fn new() -> Terms {
@@ -131,7 +137,8 @@ impl Terms {
             terms: Vec::new(),
             info: Vec::new(),
             ids: TermMap::default(),
-            bytes: 0,
+            derivatives: TermMap::default(),
+            payload_bytes: 0,
         };
         let nothing = terms.intern(
             Term::Nothing,
@@ -160,12 +167,7 @@ impl Terms {
     /// (`max_nfa_bytes`) when the terms need more than `max_bytes`.
     pub fn parse(pattern: &str, max_bytes: usize) -> Result<Option<(Terms, TermId)>> {
         let mut terms = Terms::new();
-        let mut parser = Parser {
-            text: pattern,
-            pos: 0,
-            terms: &mut terms,
-            max_bytes,
-        };
+        let mut parser = Parser::new(pattern, &mut terms, max_bytes);
         let root = match parser.alternation(0) {
             Ok(root) if parser.pos == pattern.len() => Some(root),
             Ok(_) | Err(Unparsed::Syntax) => None,
@@ -200,9 +202,18 @@ impl Terms {
         self.terms.len()
     }
 
-    /// Bytes held (estimated).
+    /// Bytes held: the arena's and the maps' allocations (capacities, not lengths: a vector or table
+    /// holds up to twice what it uses) and the terms' payloads.
     pub fn memory_bytes(&self) -> usize {
-        self.bytes
+        // A hash table holds one control byte per bucket besides the entry.
+        fn table<K, V>(map: &TermMap<K, V>) -> usize {
+            map.capacity() * 8 / 7 * (std::mem::size_of::<(K, V)>() + 1)
+        }
+        self.terms.capacity() * std::mem::size_of::<Term>()
+            + self.info.capacity() * std::mem::size_of::<Info>()
+            + table(&self.ids)
+            + table(&self.derivatives)
+            + self.payload_bytes
     }
 
     /// Whether `term` matches the empty text.
@@ -258,7 +269,47 @@ impl Terms {
     }
 
     /// The derivative of `term` by `byte`: the term of every text `t` such that `byte t` matches `term`.
+    /// Each (term, byte) is derived once and remembered, so that the states a walk reaches share the
+    /// derivatives of their common parts (the optional members after the one just read, say).
     pub fn derive(&mut self, term: TermId, byte: u8) -> TermId {
+        // What a byte comparison decides is not remembered (a lookup would cost more).
+        if !self.may_start_with(term, byte) {
+            return NOTHING;
+        }
+        match &self.terms[term as usize] {
+            Term::Bytes(..) => return EMPTY,
+            Term::Literal(bytes) => {
+                let rest = bytes[1..].to_vec();
+                return self.literal(&rest);
+            }
+            _ => {}
+        }
+        if let Some(&known) = self.derivatives.get(&(term, byte)) {
+            return known;
+        }
+        let derived = self.derive_new(term, byte);
+        self.derivatives.insert((term, byte), derived);
+        derived
+    }
+
+    /// False when `term` cannot start with `byte` as its own first byte or its head's (a byte range or
+    /// literal) shows; true otherwise (it may).
+    #[inline]
+    fn may_start_with(&self, term: TermId, byte: u8) -> bool {
+        let first = match self.terms[term as usize] {
+            Term::Concat(head, _) if !self.nullable(head) => head,
+            _ => term,
+        };
+        match &self.terms[first as usize] {
+            Term::Nothing | Term::Empty => false,
+            &Term::Bytes(lo, hi) => (lo..=hi).contains(&byte),
+            Term::Literal(bytes) => bytes[0] == byte,
+            _ => true,
+        }
+    }
+
+    /// [`Terms::derive`] of a pair not derived before.
+    fn derive_new(&mut self, term: TermId, byte: u8) -> TermId {
         match &self.terms[term as usize] {
             Term::Nothing | Term::Empty => NOTHING,
             &Term::Bytes(lo, hi) => {
@@ -291,35 +342,64 @@ impl Terms {
                 let rest = self.repeat(body, min.saturating_sub(1), max);
                 self.distribute(head, rest)
             }
-            Term::Concat(..) => {
-                // Along the chain: the head's derivative then the rest, and past a nullable head the same
-                // for the rest (iterative, so that a long chain of optional parts needs no deep stack).
-                let mut parts = Vec::new();
-                let mut at = term;
-                loop {
-                    match self.terms[at as usize] {
-                        Term::Concat(head, tail) => {
-                            let derived = self.derive(head, byte);
-                            if derived != NOTHING {
-                                let part = self.distribute(derived, tail);
-                                parts.push(part);
-                            }
-                            if !self.nullable(head) {
-                                break;
-                            }
-                            at = tail;
-                        }
-                        _ => {
-                            parts.push(self.derive(at, byte));
-                            break;
-                        }
-                    }
-                }
-                match parts.len() {
-                    1 => parts[0],
-                    _ => self.alt(parts),
-                }
+            Term::Concat(..) => self.derive_chain(term, byte),
+        }
+    }
+
+    /// The derivative of concatenation `term`: along the chain, the head's derivative then the rest, and
+    /// past a nullable head the same for the rest, up to a rest whose derivative is known (iterative, so
+    /// that a long chain of optional parts needs no deep stack). The rests passed are remembered too while
+    /// their derivative is a term already built (no head on the way matched `byte`), which makes the next
+    /// state along the chain find its derivative at once.
+    fn derive_chain(&mut self, term: TermId, byte: u8) -> TermId {
+        // (rest of the chain, what its head contributes).
+        let mut chain: Vec<(TermId, TermId)> = Vec::new();
+        let mut at = term;
+        let end = loop {
+            if at != term
+                && let Some(&known) = self.derivatives.get(&(at, byte))
+            {
+                break known;
             }
+            match self.terms[at as usize] {
+                Term::Concat(head, tail) => {
+                    let derived = self.derive(head, byte);
+                    let part = if derived == NOTHING {
+                        NOTHING
+                    } else {
+                        self.distribute(derived, tail)
+                    };
+                    if !self.nullable(head) {
+                        break part;
+                    }
+                    chain.push((at, part));
+                    at = tail;
+                }
+                _ => break self.derive(at, byte),
+            }
+        };
+        // Back along the chain: each rest's derivative is its part or the derivatives after it.
+        let mut parts: Vec<TermId> = Vec::new();
+        if end != NOTHING {
+            parts.push(end);
+        }
+        if at != term {
+            // The rest that ended the walk (known already, or whose head is not nullable).
+            self.derivatives.insert((at, byte), end);
+        }
+        for (index, &(rest, part)) in chain.iter().enumerate().rev() {
+            if part != NOTHING {
+                parts.push(part);
+            }
+            if index > 0 && parts.len() <= 1 {
+                let known = parts.first().copied().unwrap_or(NOTHING);
+                self.derivatives.insert((rest, byte), known);
+            }
+        }
+        match parts.len() {
+            0 => NOTHING,
+            1 => parts[0],
+            _ => self.alt(parts),
         }
     }
 
@@ -348,8 +428,9 @@ impl Terms {
             Term::Alt(items) => items.len() * 4,
             _ => 0,
         };
-        self.bytes +=
-            2 * (std::mem::size_of::<Term>() + payload) + std::mem::size_of::<Info>() + 16;
+        if payload > 0 {
+            self.payload_bytes += 2 * (payload.next_multiple_of(8) + HEAP_BLOCK_OVERHEAD);
+        }
         let id = self.terms.len() as TermId;
         self.ids.insert(term.clone(), id);
         self.terms.push(term);
@@ -574,7 +655,7 @@ impl Terms {
 
     /// Converts `regex-syntax`'s `Hir` (recursion bounded by its nest limit).
     fn hir_term(&mut self, hir: &Hir, max_bytes: usize) -> std::result::Result<TermId, Unparsed> {
-        if self.bytes > max_bytes {
+        if self.memory_bytes() > max_bytes {
             return Err(Unparsed::TooBig);
         }
         Ok(match hir.kind() {
@@ -665,14 +746,215 @@ enum Atom {
 }
 
 /// The own parser (see the module documentation for what it reads).
+///
+/// A regex the schema compiler writes repeats itself: each use of a `$ref`, each string body, each
+/// number is the same text again. The parser reads each distinct group `(…)` and class `[…]` once: a
+/// group or class whose text equals one read before is the same term (hash-consing would give the same
+/// id again), so its text is skipped. Candidates are found by a hash of each group's and class's text
+/// from one pass over the regex before parsing, and confirmed by comparing the texts.
 struct Parser<'a> {
     text: &'a str,
     pos: usize,
     terms: &'a mut Terms,
     max_bytes: usize,
+    /// Every `(` and `[` (by the pre-pass), in text order.
+    spans: Vec<Span>,
+    /// (text hash, length) of a group or class read → where it was read, its term, its nesting height.
+    read: TermMap<(u64, u32), (u32, TermId, usize)>,
+    /// Classes written as one character or escape (`.`, `\d`) → their terms.
+    sets: TermMap<&'a str, TermId>,
+    /// The deepest group level entered so far within the group being read.
+    deepest: usize,
 }
 
-impl Parser<'_> {
+/// A group's or a class's text, as the pre-pass found it.
+#[derive(Clone, Copy, Debug)]
+struct Span {
+    open: u32,
+    /// Just past its closing `)` or `]`; 0 when none was found.
+    close: u32,
+    /// [`SpanHasher`]'s hash of `text[open..close]`.
+    hash: u64,
+}
+
+/// Groups and classes shorter than this are parsed again (a lookup costs about as much).
+const MIN_SPAN: u32 = 8;
+
+/// A polynomial hash of text slices from one pass over the text: with `S(i)` the sum of `byte_j × B^j`
+/// for `j < i` (wrapping), the hash of `i..k` is `(S(k) − S(i)) × B^−i`, which is the same for equal texts
+/// anywhere. `B` is odd, so it has an inverse modulo 2^64.
+struct SpanHasher {
+    sum: u64,
+    power: u64,
+    inverse_power: u64,
+}
+
+impl SpanHasher {
+    const BASE: u64 = 0x9E37_79B9_7F4A_7C15;
+
+    /// `BASE`'s inverse modulo 2^64 (Newton's iteration doubles the correct low bits each step).
+    const INVERSE: u64 = {
+        let mut inverse = Self::BASE;
+        let mut step = 0;
+        while step < 6 {
+            inverse = inverse.wrapping_mul(2u64.wrapping_sub(Self::BASE.wrapping_mul(inverse)));
+            step += 1;
+        }
+        inverse
+    };
+
+    fn add(&mut self, byte: u8) {
+        self.sum = self
+            .sum
+            .wrapping_add(u64::from(byte).wrapping_mul(self.power));
+        self.power = self.power.wrapping_mul(Self::BASE);
+        self.inverse_power = self.inverse_power.wrapping_mul(Self::INVERSE);
+    }
+}
+
+/// Every group and class of `text` with the hash of its text: one pass that follows escapes and class
+/// brackets as the parser reads them (where it reads them differently, a text is only parsed again).
+fn spans(text: &str) -> Vec<Span> {
+    #[derive(Clone, Copy, PartialEq)]
+    enum Mode {
+        Plain,
+        Escape,
+        /// Just after `[` (a `^` or `]` here is not the end).
+        ClassStart,
+        /// Just after `[^`.
+        ClassNegated,
+        Class,
+        ClassEscape,
+    }
+    let mut spans = Vec::new();
+    // Open groups: (index in `spans`, sum and inverse power at the open).
+    let mut groups: Vec<(usize, u64, u64)> = Vec::new();
+    let mut class: (usize, u64, u64) = (0, 0, 0);
+    let mut hasher = SpanHasher {
+        sum: 0,
+        power: 1,
+        inverse_power: 1,
+    };
+    let mut mode = Mode::Plain;
+    let close = |spans: &mut Vec<Span>,
+                 (at, sum, inverse): (usize, u64, u64),
+                 hasher: &SpanHasher,
+                 end: usize| {
+        let span: &mut Span = &mut spans[at];
+        span.close = end as u32;
+        span.hash = hasher.sum.wrapping_sub(sum).wrapping_mul(inverse);
+    };
+    for (i, &byte) in text.as_bytes().iter().enumerate() {
+        let open = (spans.len(), hasher.sum, hasher.inverse_power);
+        hasher.add(byte);
+        mode = match (mode, byte) {
+            (Mode::Plain, b'\\') => Mode::Escape,
+            (Mode::Plain, b'(') => {
+                groups.push(open);
+                spans.push(Span {
+                    open: i as u32,
+                    close: 0,
+                    hash: 0,
+                });
+                Mode::Plain
+            }
+            (Mode::Plain, b')') => {
+                if let Some(group) = groups.pop() {
+                    close(&mut spans, group, &hasher, i + 1);
+                }
+                Mode::Plain
+            }
+            (Mode::Plain, b'[') => {
+                class = open;
+                spans.push(Span {
+                    open: i as u32,
+                    close: 0,
+                    hash: 0,
+                });
+                Mode::ClassStart
+            }
+            (Mode::Plain | Mode::Escape, _) => Mode::Plain,
+            (Mode::ClassStart, b'^') => Mode::ClassNegated,
+            (Mode::ClassStart | Mode::ClassNegated | Mode::Class | Mode::ClassEscape, b'\\')
+                if mode != Mode::ClassEscape =>
+            {
+                Mode::ClassEscape
+            }
+            (Mode::Class, b']') => {
+                close(&mut spans, class, &hasher, i + 1);
+                Mode::Plain
+            }
+            (_, _) => Mode::Class,
+        };
+    }
+    spans
+}
+
+impl<'a> Parser<'a> {
+    fn new(text: &'a str, terms: &'a mut Terms, max_bytes: usize) -> Parser<'a> {
+        Parser {
+            text,
+            pos: 0,
+            terms,
+            max_bytes,
+            spans: spans(text),
+            read: TermMap::default(),
+            sets: TermMap::default(),
+            deepest: 0,
+        }
+    }
+
+    /// The term of the group or class opening at `open`, when the same text was read before (and its
+    /// groups fit under the nesting limit from `depth`): the parser then stands past it.
+    fn known(&mut self, open: usize, depth: usize) -> Option<TermId> {
+        let at = self
+            .spans
+            .binary_search_by_key(&(open as u32), |span| span.open)
+            .ok()?;
+        let span = self.spans[at];
+        let len = span.close.checked_sub(span.open)?;
+        if len < MIN_SPAN {
+            return None;
+        }
+        let &(start, term, height) = self.read.get(&(span.hash, len))?;
+        let (start, len) = (start as usize, len as usize);
+        if depth + height >= NEST_LIMIT
+            || self.text.as_bytes()[start..start + len] != self.text.as_bytes()[open..open + len]
+        {
+            return None;
+        }
+        self.pos = span.close as usize;
+        self.deepest = self.deepest.max(depth + height);
+        Some(term)
+    }
+
+    /// Records `term` as the reading of the group or class from `open` to here.
+    fn remember(&mut self, open: usize, term: TermId, height: usize) {
+        let Ok(at) = self
+            .spans
+            .binary_search_by_key(&(open as u32), |span| span.open)
+        else {
+            return;
+        };
+        let span = self.spans[at];
+        let len = span.close.wrapping_sub(span.open);
+        if span.close as usize == self.pos && len >= MIN_SPAN {
+            self.read
+                .entry((span.hash, len))
+                .or_insert((span.open, term, height));
+        }
+    }
+
+    /// The term of the class written `text` (one character or escape), built the first time.
+    fn set_once(&mut self, text: &'a str, build: impl FnOnce(&mut Terms) -> TermId) -> TermId {
+        if let Some(&term) = self.sets.get(text) {
+            return term;
+        }
+        let term = build(self.terms);
+        self.sets.insert(text, term);
+        term
+    }
+
     #[inline]
     fn peek(&self) -> Option<char> {
         self.text[self.pos..].chars().next()
@@ -704,7 +986,7 @@ impl Parser<'_> {
             self.pos += 1;
         }
         let term = self.terms.alt_with_words(branches, words);
-        if self.terms.bytes > self.max_bytes {
+        if self.terms.memory_bytes() > self.max_bytes {
             return Err(Unparsed::TooBig);
         }
         Ok(term)
@@ -744,7 +1026,7 @@ impl Parser<'_> {
 
     /// The rest of a sequence as a term.
     fn terms_sequence(&mut self, depth: usize) -> Parsed<TermId> {
-        if self.terms.bytes > self.max_bytes {
+        if self.terms.memory_bytes() > self.max_bytes {
             return Err(Unparsed::TooBig);
         }
         let mut items: Vec<TermId> = Vec::new();
@@ -789,6 +1071,10 @@ impl Parser<'_> {
         let c = self.bump().ok_or(Unparsed::Syntax)?;
         Ok(match c {
             '(' => {
+                let open = self.pos - 1;
+                if let Some(known) = self.known(open, depth) {
+                    return Ok(Err(known));
+                }
                 if self.peek_byte(0) == Some(b'?') {
                     if self.peek_byte(1) != Some(b':') {
                         return Err(Unparsed::Syntax);
@@ -798,24 +1084,42 @@ impl Parser<'_> {
                 if depth + 1 >= NEST_LIMIT {
                     return Err(Unparsed::Syntax);
                 }
+                let outer = std::mem::replace(&mut self.deepest, depth + 1);
                 let inner = self.alternation(depth + 1)?;
                 if self.bump() != Some(')') {
                     return Err(Unparsed::Syntax);
                 }
+                let height = self.deepest - depth;
+                self.deepest = self.deepest.max(outer);
+                self.remember(open, inner, height);
                 Err(inner)
             }
             '[' => {
+                let open = self.pos - 1;
+                if let Some(known) = self.known(open, depth) {
+                    return Ok(Err(known));
+                }
                 let class = self.class()?;
-                Err(self.terms.class(&class))
+                let term = self.terms.class(&class);
+                self.remember(open, term, 0);
+                Err(term)
             }
-            '.' => Err(self.terms.class(&ClassUnicode::new([
-                ClassUnicodeRange::new('\0', '\x09'),
-                ClassUnicodeRange::new('\x0B', char::MAX),
-            ]))),
-            '\\' => match self.escape()? {
-                Atom::Char(c) => Ok(c),
-                Atom::Set(class) => Err(self.terms.class(&class)),
-            },
+            '.' => Err(self.set_once(".", |terms| {
+                terms.class(&ClassUnicode::new([
+                    ClassUnicodeRange::new('\0', '\x09'),
+                    ClassUnicodeRange::new('\x0B', char::MAX),
+                ]))
+            })),
+            '\\' => {
+                let start = self.pos - 1;
+                match self.escape()? {
+                    Atom::Char(c) => Ok(c),
+                    Atom::Set(class) => {
+                        let text = &self.text[start..self.pos];
+                        Err(self.set_once(text, |terms| terms.class(&class)))
+                    }
+                }
+            }
             '^' | '$' | '*' | '+' | '?' | '{' | '}' | ']' | ')' => return Err(Unparsed::Syntax),
             c => Ok(c),
         })
@@ -1045,12 +1349,7 @@ mod tests {
                     continue;
                 };
                 let mut own = Terms::new();
-                let mut parser = Parser {
-                    text: &pattern,
-                    pos: 0,
-                    terms: &mut own,
-                    max_bytes: usize::MAX,
-                };
+                let mut parser = Parser::new(&pattern, &mut own, usize::MAX);
                 let own_root = match parser.alternation(0) {
                     Ok(root) if parser.pos == pattern.len() => root,
                     _ => continue,
@@ -1069,6 +1368,87 @@ mod tests {
             }
         }
         assert!(read > 1000, "the own parser read only {read} classes");
+    }
+
+    /// A group or class whose text was read before is not read again, and means what reading it again
+    /// would: the own parser (skipping repeats) and the `Hir` conversion (reading everything) agree on
+    /// patterns made of repeated groups in different contexts.
+    #[test]
+    fn repeated_groups_are_read_once_and_mean_the_same() {
+        let body = r#"(?:[^"\\\x00-\x1F]|\\["\\/bfnrt])"#;
+        let number = "(?:-?(?:0|[1-9][0-9]*)(?:\\.[0-9]+)?)";
+        for pattern in [
+            format!(r#"\{{"a":"{body}*","b":{number},"c":\[(?:"{body}*"(?:,"{body}*")*)?\]\}}"#),
+            format!("(?:{number}|x{number}y|(?:{number}){{2,3}})+"),
+            format!("{body}{body}?(?:{body}|[ab])*[^a]"),
+        ] {
+            let mut own = Terms::new();
+            let mut parser = Parser::new(&pattern, &mut own, usize::MAX);
+            let own_root = parser.alternation(0).unwrap();
+            assert_eq!(parser.pos, pattern.len());
+            assert!(
+                parser.read.len() >= 2,
+                "{pattern}: {} texts read",
+                parser.read.len()
+            );
+            let mut general = Terms::new();
+            let hir = regex_syntax::parse(&pattern).unwrap();
+            let general_root = general.hir_term(&hir, usize::MAX).unwrap();
+            for text in [
+                r#"{"a":"x\"y","b":-1.5,"c":[]}"#,
+                r#"{"a":"","b":0,"c":["a","\n"]}"#,
+                r#"{"a":"","b":01,"c":[]}"#,
+                "12x3y-4",
+                "x1y",
+                "1212",
+                "aab",
+                "\\\"b",
+                "\\q",
+            ] {
+                assert_eq!(
+                    matches(&mut own, own_root, text.as_bytes()),
+                    matches(&mut general, general_root, text.as_bytes()),
+                    "{pattern} on {text}"
+                );
+            }
+        }
+    }
+
+    /// A group read at a shallow level is read again where its copy would pass the nesting limit, so
+    /// that text deeper than the own parser reads goes to `regex-syntax` as before.
+    #[test]
+    fn a_repeated_group_past_the_nesting_limit_is_not_taken_as_read() {
+        let deep = format!("{}a{}", "(?:".repeat(60), ")".repeat(60));
+        let pattern = format!("{deep}{}{deep}{}", "(?:".repeat(60), ")".repeat(60));
+        let mut terms = Terms::new();
+        let mut parser = Parser::new(&pattern, &mut terms, usize::MAX);
+        assert!(matches!(parser.alternation(0), Err(Unparsed::Syntax)));
+        // A copy that fits is taken as read.
+        let pattern = format!("{deep}(?:{deep})");
+        let mut terms = Terms::new();
+        let mut parser = Parser::new(&pattern, &mut terms, usize::MAX);
+        let root = parser.alternation(0).unwrap();
+        assert!(matches(&mut terms, root, b"aa"));
+    }
+
+    /// Derivatives are remembered: deriving again builds nothing and gives the same term, and a chain of
+    /// optional parts derived by a byte none of them starts with leaves each rest's derivative known.
+    #[test]
+    fn derivatives_are_remembered_along_chains() {
+        let (mut terms, root) = parse("(?:,a)?(?:,b)?(?:,c)?(?:,d)?}");
+        let after = terms.derive(root, b'}');
+        assert_eq!(after, EMPTY);
+        let known = terms.derivatives.len();
+        let built = terms.len();
+        assert_eq!(terms.derive(root, b'}'), EMPTY);
+        assert_eq!((terms.derivatives.len(), terms.len()), (known, built));
+        // Each rest of the chain was derived by `}` on the way: the state after `,a` finds it known.
+        let comma = terms.derive(root, b',');
+        let rest = terms.derive(comma, b'a');
+        let known = terms.derivatives.len();
+        assert_eq!(terms.derive(rest, b'}'), EMPTY);
+        assert_eq!(terms.derivatives.len(), known);
+        assert!(terms.memory_bytes() > 0);
     }
 
     /// A count of `u32::MAX` is a count, not "unbounded": such a repetition is not read as terms.

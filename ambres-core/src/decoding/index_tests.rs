@@ -560,6 +560,25 @@ fn wider_regex_strategy() -> impl Strategy<Value = String> {
     })
 }
 
+/// Regexes over copies of two groups drawn from [`wider_regex_strategy`] and [`regex_strategy`].
+fn repeated_groups_strategy() -> impl Strategy<Value = String> {
+    (wider_regex_strategy(), regex_strategy()).prop_flat_map(|(a, b)| {
+        let leaf = prop_oneof![
+            Just(format!("(?:{a}|ab)")),
+            Just(format!("[^a\\\\]{{0,2}}(?:{b}|cc)")),
+            Just("c".to_string()),
+        ];
+        leaf.prop_recursive(3, 16, 3, |inner| {
+            prop_oneof![
+                (inner.clone(), inner.clone()).prop_map(|(a, b)| format!("{a}{b}")),
+                (inner.clone(), inner.clone()).prop_map(|(a, b)| format!("(?:{a}|{b})")),
+                inner.clone().prop_map(|a| format!("(?:{a})*")),
+                inner.prop_map(|a| format!("(?:{a}){{0,2}}")),
+            ]
+        })
+    })
+}
+
 fn token_strategy() -> impl Strategy<Value = Vec<u8>> {
     prop::collection::vec(
         prop_oneof![
@@ -846,6 +865,23 @@ proptest! {
     #[test]
     fn derivative_dfa_masks_equal_the_lazy_nfa_masks_on_regexes(
         pattern in prop_oneof![regex_strategy(), wider_regex_strategy()],
+        tokens in prop::collection::vec(token_strategy(), 0..12),
+        choices in prop::collection::vec((any::<prop::sample::Index>(), 0usize..12), 16),
+    ) {
+        let v = byte_complete(tokens);
+        let constraint = Constraint::Regex(pattern);
+        if let Some((derived, nfa)) =
+            two_ways(&constraint, &v, Determinize::Derivatives, Determinize::Nfa)
+        {
+            assert_same_walk(&derived, &nfa, &choices)?;
+        }
+    }
+
+    /// The same on regexes made of copies of two random groups in random contexts (nested, repeated,
+    /// alternated), which the derivative parser reads once each.
+    #[test]
+    fn derivative_dfa_masks_equal_the_lazy_nfa_masks_on_repeated_groups(
+        pattern in repeated_groups_strategy(),
         tokens in prop::collection::vec(token_strategy(), 0..12),
         choices in prop::collection::vec((any::<prop::sample::Index>(), 0usize..12), 16),
     ) {
