@@ -162,16 +162,8 @@ impl Automaton {
             }),
             failed: None,
         };
-        automaton.start = match automaton.intern_term(root) {
-            Some(start) => start,
-            None => {
-                return Err(automaton
-                    .failed
-                    .take()
-                    .expect("a failed intern records why"));
-            }
-        };
-        Ok(automaton)
+        let start = automaton.intern_term(root);
+        automaton.started(start)
     }
 
     /// Whether `nfa` can be determinized lazily here: no look-around assertions (anchors, word
@@ -237,16 +229,31 @@ impl Automaton {
             .unwrap_or(0);
         lazy.begin();
         lazy.close(start_id);
-        automaton.start = match automaton.intern() {
-            Some(start) => start,
-            None => {
-                return Err(automaton
-                    .failed
-                    .take()
-                    .expect("a failed intern records why"));
+        let start = automaton.intern();
+        automaton.started(start)
+    }
+
+    /// This automaton with its start state, or the limit that interning the start state hit.
+    fn started(mut self, start: Option<u32>) -> Result<Automaton> {
+        match start {
+            Some(start) => {
+                self.start = start;
+                Ok(self)
             }
-        };
-        Ok(automaton)
+            None => Err(self.failed.take().expect("a failed intern records why")),
+        }
+    }
+
+    /// Records the transition of `state` on `class` to the interned `next`, or nothing when interning hit
+    /// a limit (then [`DEAD`], the limit recorded in `failed`).
+    fn record(&mut self, state: u32, class: usize, next: Option<u32>) -> u32 {
+        match next {
+            Some(next) => {
+                self.table[state as usize * self.class_count + class] = next;
+                next
+            }
+            None => DEAD,
+        }
     }
 
     /// Whether states are still determinized on demand.
@@ -344,13 +351,20 @@ impl Automaton {
         self.failed.take()
     }
 
-    /// Bytes held: the transition table, per-state data, and a lazy automaton's sets and NFA, or terms.
+    /// Bytes held: the transition table, per-state data, and a lazy automaton's sets and NFA, or terms
+    /// (allocations: vector capacities, not lengths).
     pub fn memory_bytes(&self) -> usize {
         let lazy = self.lazy.as_ref().map_or(0, |lazy| {
-            lazy.set_bytes + lazy.nfa.memory_usage() + lazy.nfa_distance.len() * 8
+            lazy.set_bytes + lazy.nfa.memory_usage() + lazy.nfa_distance.capacity() * 4
         });
         let derived = self.derived.as_ref().map_or(0, Derived::memory_bytes);
-        self.table.len() * 4 + self.len() * (1 + 4 + 1) + 256 + lazy + derived
+        self.table.capacity() * 4
+            + self.accepting.capacity()
+            + self.distance.capacity() * 4
+            + self.loops.capacity()
+            + 256
+            + lazy
+            + derived
     }
 
     /// Builds the transition of `state` on `class` (lazy automata; a complete one has no unknown entry).
@@ -360,13 +374,8 @@ impl Automaton {
             let byte = derived.representatives[class];
             let term = derived.states[state as usize];
             let next = derived.terms.derive(term, byte);
-            return match self.intern_term(next) {
-                Some(next) => {
-                    self.table[state as usize * self.class_count + class] = next;
-                    next
-                }
-                None => DEAD,
-            };
+            let next = self.intern_term(next);
+            return self.record(state, class, next);
         }
         let Some(lazy) = self.lazy.as_mut() else {
             return DEAD;
@@ -385,13 +394,8 @@ impl Automaton {
                 lazy.close(target.as_u32());
             }
         }
-        match self.intern() {
-            Some(next) => {
-                self.table[state as usize * self.class_count + class] = next;
-                next
-            }
-            None => DEAD,
-        }
+        let next = self.intern();
+        self.record(state, class, next)
     }
 
     /// The state of `term` (built now if new; [`DEAD`] for the empty language), or `None` when a limit
@@ -412,7 +416,7 @@ impl Automaton {
             self.failed = Some(states_limit(id));
             return None;
         }
-        let grown = derived.memory_bytes() - derived.base_bytes + STATE_BYTES;
+        let grown = derived.memory_bytes().saturating_sub(derived.base_bytes) + STATE_BYTES;
         let table_bytes = (id + 1) * self.class_count * 4;
         if grown + table_bytes > derived.limits.dfa_bytes {
             self.failed = Some(bytes_limit(derived.limits.dfa_bytes, id));
@@ -555,8 +559,11 @@ impl Automaton {
 const STATE_BYTES: usize = 16;
 
 impl Derived {
+    /// The terms, each state's term and the term → state map (its capacity, a control byte per bucket).
     fn memory_bytes(&self) -> usize {
-        self.terms.memory_bytes() + self.states.len() * STATE_BYTES
+        self.terms.memory_bytes()
+            + self.states.capacity() * 4
+            + self.ids.capacity() * 8 / 7 * (std::mem::size_of::<(TermId, u32)>() + 1)
     }
 }
 
@@ -824,6 +831,31 @@ mod tests {
         }
         let lazy = build("[a&&b]", limits(), Determinize::Derivatives).unwrap();
         assert_eq!(lazy.start(), DEAD);
+    }
+
+    /// Terms over their limit leave the regex to the NFA under the same limit: the terms of `\w` (the
+    /// UTF-8 sequences of every Unicode word character, about 290 kB) outgrow 100 kB where its NFA (about
+    /// 36 kB) does not, and an anchor after the point where the terms stopped is read by the NFA.
+    #[test]
+    fn terms_over_their_limit_leave_the_regex_to_the_nfa() {
+        let mut small = limits();
+        small.nfa_bytes = 100_000;
+        let mut anchored = build(r"\w{2}$", small, Determinize::Derivatives).unwrap();
+        assert!(!anchored.is_lazy());
+        assert!(accepts(&mut anchored, "aé".as_bytes()));
+        assert!(!accepts(&mut anchored, b"a-"));
+        let mut plain = build(r"\w{2}", small, Determinize::Derivatives).unwrap();
+        assert!(plain.is_lazy() && !plain.is_derived());
+        assert!(accepts(&mut plain, "é1".as_bytes()));
+        // Over the NFA's limit too: its typed error.
+        small.nfa_bytes = 1_000;
+        assert!(matches!(
+            build(r"\w{2}$", small, Determinize::Derivatives),
+            Err(Error::LimitExceeded {
+                limit: "max_nfa_bytes",
+                ..
+            })
+        ));
     }
 
     #[test]

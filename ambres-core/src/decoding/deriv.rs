@@ -161,17 +161,18 @@ impl Terms {
     }
 
     /// The terms of `pattern` (whole-text match) and its root, or `None` when it has look-around
-    /// assertions (anchors, word boundaries), which terms cannot express.
+    /// assertions (anchors, word boundaries), which terms cannot express, or when the terms would need more
+    /// than `max_bytes`: the Thompson NFA, under the same limit, then decides (it may fit, and text past
+    /// the point where the terms stopped may hold an anchor that only the NFA reads).
     ///
-    /// Errors: [`Error::InvalidRegex`] for text `regex-syntax` refuses; [`Error::LimitExceeded`]
-    /// (`max_nfa_bytes`) when the terms need more than `max_bytes`.
+    /// Errors: [`Error::InvalidRegex`] for text `regex-syntax` refuses.
     pub fn parse(pattern: &str, max_bytes: usize) -> Result<Option<(Terms, TermId)>> {
         let mut terms = Terms::new();
         let mut parser = Parser::new(pattern, &mut terms, max_bytes);
         let root = match parser.alternation(0) {
             Ok(root) if parser.pos == pattern.len() => Some(root),
             Ok(_) | Err(Unparsed::Syntax) => None,
-            Err(Unparsed::TooBig) => return Err(terms_limit(max_bytes)),
+            Err(Unparsed::TooBig) => return Ok(None),
         };
         let root = match root {
             Some(root) => root,
@@ -188,8 +189,7 @@ impl Terms {
                     })?;
                 match terms.hir_term(&hir, max_bytes) {
                     Ok(root) => root,
-                    Err(Unparsed::Syntax) => return Ok(None),
-                    Err(Unparsed::TooBig) => return Err(terms_limit(max_bytes)),
+                    Err(Unparsed::Syntax | Unparsed::TooBig) => return Ok(None),
                 }
             }
         };
@@ -706,13 +706,6 @@ impl Terms {
                 self.alt_with_words(terms, words)
             }
         })
-    }
-}
-
-fn terms_limit(max_bytes: usize) -> Error {
-    Error::LimitExceeded {
-        limit: "max_nfa_bytes",
-        detail: format!("the regex's terms need more than {max_bytes} bytes"),
     }
 }
 
@@ -1523,13 +1516,8 @@ mod tests {
                 "{bad}"
             );
         }
-        assert!(matches!(
-            Terms::parse("[a-z]{40}", 64),
-            Err(Error::LimitExceeded {
-                limit: "max_nfa_bytes",
-                ..
-            })
-        ));
+        // Terms over the limit: the NFA decides.
+        assert!(Terms::parse("[a-z]{40}", 64).unwrap().is_none());
     }
 
     #[test]
