@@ -14,6 +14,40 @@ pub(crate) fn candle_error(message: impl Into<String>, source: candle_core::Erro
     Error::model_with_source(BACKEND, message, source)
 }
 
+/// The error of a session whose state a failed step left unusable (its cache may hold a partial evaluation).
+pub(crate) fn state_lost() -> Error {
+    Error::model(BACKEND, "session state lost after an error")
+}
+
+/// What every session checks before it evaluates a token it is asked to accept: that no failed step lost its
+/// state (`alive`), that the id is one of the `vocabulary` ids, and that it is not `image`, the placeholder
+/// (id, name) a vision-language prompt holds where an image's features go, which only an image may fill.
+pub(crate) fn check_accepted(
+    token: u32,
+    alive: bool,
+    vocabulary: usize,
+    image: Option<(u32, &str)>,
+) -> Result<(), Error> {
+    if !alive {
+        return Err(state_lost());
+    }
+    if token as usize >= vocabulary {
+        return Err(Error::model(
+            BACKEND,
+            format!("token id {token} is outside the vocabulary of {vocabulary}"),
+        ));
+    }
+    if let Some((id, name)) = image
+        && token == id
+    {
+        return Err(Error::model(
+            BACKEND,
+            format!("the {name} token {id} cannot be accepted as text"),
+        ));
+    }
+    Ok(())
+}
+
 /// How many evaluated sequences a model keeps: the end of the last two sessions' prompts and generations,
 /// which is what the turns of one dialogue and the locator's fresh conversations continue from.
 const KEPT_SEQUENCES: usize = 4;
@@ -166,6 +200,31 @@ mod tests {
         assert_eq!(kept_states(&store), ["d", "c", "a again"]);
         store.clear();
         assert!(kept_states(&store).is_empty());
+    }
+
+    fn message(result: Result<(), Error>) -> String {
+        match result {
+            Err(Error::Model { message, .. }) => message,
+            other => panic!("expected Error::Model, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn an_accepted_token_is_a_text_id_of_a_live_session() {
+        assert!(check_accepted(9, true, 10, Some((7, "image"))).is_ok());
+        assert!(check_accepted(7, true, 10, None).is_ok());
+        assert_eq!(
+            message(check_accepted(10, true, 10, None)),
+            "token id 10 is outside the vocabulary of 10"
+        );
+        assert_eq!(
+            message(check_accepted(7, true, 10, Some((7, "image-pad")))),
+            "the image-pad token 7 cannot be accepted as text"
+        );
+        assert_eq!(
+            message(check_accepted(1, false, 10, None)),
+            "session state lost after an error"
+        );
     }
 
     #[test]

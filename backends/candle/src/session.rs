@@ -15,7 +15,7 @@ use ambres_core::Error;
 use ambres_core::model::{Message, PrefixItem as Item, TokenSession};
 
 use crate::model::Shared;
-use crate::runtime::BACKEND;
+use crate::runtime::{BACKEND, check_accepted, state_lost};
 use crate::text::TextWeights;
 
 /// One generation on a [`crate::CandleModel`]: created by `TokenModel::start`, driven by `LocalVlm`.
@@ -40,10 +40,6 @@ impl std::fmt::Debug for CandleSession {
             .field("evaluated", &self.evaluated)
             .finish_non_exhaustive()
     }
-}
-
-fn state_lost() -> Error {
-    Error::model(BACKEND, "session state lost after an error")
 }
 
 impl CandleSession {
@@ -157,11 +153,8 @@ impl TokenSession for CandleSession {
     /// outside the vocabulary is refused before anything is evaluated.
     fn accept_many(&mut self, tokens: &[u32]) -> Result<(), Error> {
         let n = self.shared.vocabulary.len();
-        if let Some(token) = tokens.iter().find(|&&t| t as usize >= n) {
-            return Err(Error::model(
-                BACKEND,
-                format!("token id {token} is outside the vocabulary of {n}"),
-            ));
+        for &token in tokens {
+            check_accepted(token, self.weights.is_some(), n, None)?;
         }
         self.evaluate(tokens)
     }

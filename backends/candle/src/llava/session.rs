@@ -10,7 +10,7 @@ use candle_core::{DType, Tensor};
 use candle_transformers::models::llama::Cache;
 
 use super::LlavaShared;
-use crate::runtime::{BACKEND, candle_error};
+use crate::runtime::{BACKEND, candle_error, check_accepted, state_lost};
 
 /// One generation on a [`LlavaModel`](super::LlavaModel): created by `TokenModel::start`, driven by
 /// `LocalVlm`. When dropped it hands its sequence back to the model for later sessions to continue from.
@@ -35,10 +35,6 @@ impl std::fmt::Debug for LlavaSession {
             .field("evaluated", &self.evaluated)
             .finish_non_exhaustive()
     }
-}
-
-fn state_lost() -> Error {
-    Error::model(BACKEND, "session state lost after an error")
 }
 
 impl LlavaShared {
@@ -254,19 +250,12 @@ impl TokenSession for LlavaSession {
     }
 
     fn accept(&mut self, token: u32) -> Result<(), Error> {
-        let n = self.shared.vocabulary.len();
-        if token as usize >= n {
-            return Err(Error::model(
-                BACKEND,
-                format!("token id {token} is outside the vocabulary of {n}"),
-            ));
-        }
-        if token == self.shared.config.image_token {
-            return Err(Error::model(
-                BACKEND,
-                "the image token cannot be accepted as text",
-            ));
-        }
+        check_accepted(
+            token,
+            self.cache.is_some(),
+            self.shared.vocabulary.len(),
+            Some((self.shared.config.image_token, "image")),
+        )?;
         self.evaluate(&[Item::Token(token)], &[])
     }
 }

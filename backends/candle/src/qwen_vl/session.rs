@@ -12,7 +12,7 @@ use candle_core::{DType, Tensor};
 use super::QwenVlShared;
 use super::text::KvCache;
 use super::vision::Encoded;
-use crate::runtime::{BACKEND, candle_error};
+use crate::runtime::{BACKEND, candle_error, check_accepted, state_lost};
 
 /// What a kept sequence holds besides its items and logits: the cache and the next rotary position.
 #[derive(Clone)]
@@ -48,10 +48,6 @@ impl std::fmt::Debug for QwenVlSession {
             .field("evaluated", &self.evaluated)
             .finish_non_exhaustive()
     }
-}
-
-fn state_lost() -> Error {
-    Error::model(BACKEND, "session state lost after an error")
 }
 
 fn positions_of(items: &[Item]) -> usize {
@@ -332,19 +328,12 @@ impl TokenSession for QwenVlSession {
     }
 
     fn accept(&mut self, token: u32) -> Result<(), Error> {
-        let n = self.shared.vocabulary.len();
-        if token as usize >= n {
-            return Err(Error::model(
-                BACKEND,
-                format!("token id {token} is outside the vocabulary of {n}"),
-            ));
-        }
-        if token == self.shared.config.image_token {
-            return Err(Error::model(
-                BACKEND,
-                "the image-pad token cannot be accepted as text",
-            ));
-        }
+        check_accepted(
+            token,
+            self.cache.is_some(),
+            self.shared.vocabulary.len(),
+            Some((self.shared.config.image_token, "image-pad")),
+        )?;
         self.evaluate(&[Item::Token(token)], &[])
     }
 }
