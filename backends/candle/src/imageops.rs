@@ -3,8 +3,22 @@
 //! order before 13.0, which runs the vertical pass first when the height shrinks much more than the width), each
 //! rounding to 8 bits, with the filter's support widened by the scale when shrinking (antialiasing) and 22-bit
 //! fixed-point weights. Reproducing it exactly makes preprocessed pixels bit-identical to the references'.
+//!
+//! Also what the `transformers` image processors' `preprocessor_config.json` says of resampling and pixel
+//! values alike (`resample`; `do_rescale`, `rescale_factor`, `do_normalize`, `image_mean`, `image_std`).
 
+use ambres_core::Error;
 use image::RgbImage;
+use serde_json::Value;
+
+use crate::folder::Keys;
+
+/// OpenAI CLIP's mean and std (`CLIPImageProcessor`'s and `Qwen2VLImageProcessor`'s defaults), written as
+/// published.
+#[allow(clippy::excessive_precision)]
+pub(crate) const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
+#[allow(clippy::excessive_precision)]
+pub(crate) const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
 
 /// PIL's resampling filters that the processor may name (`resample`: 2 bilinear, 3 bicubic).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -16,6 +30,20 @@ pub(crate) enum Filter {
 }
 
 impl Filter {
+    /// The processor's `resample` (absent: bicubic, both processors' default); another filter is an
+    /// [`Error::Unsupported`].
+    pub(crate) fn read(keys: &Keys<'_>) -> Result<Self, Error> {
+        match keys.get("resample").map(Value::as_u64) {
+            None | Some(Some(3)) => Ok(Filter::Bicubic),
+            Some(Some(2)) => Ok(Filter::Bilinear),
+            Some(other) => Err(Error::unsupported(format!(
+                "`resample` {} ({}): bilinear (2) and bicubic (3) are supported",
+                other.map_or("?".to_owned(), |n| n.to_string()),
+                keys.path.display()
+            ))),
+        }
+    }
+
     fn support(self) -> f64 {
         match self {
             Filter::Bilinear => 1.0,
@@ -121,9 +149,159 @@ pub(crate) fn resample(image: &RgbImage, width: u32, height: u32, filter: Filter
     out
 }
 
+/// How a processor turns a pixel's byte into the value the vision tower gets: times `rescale_factor` (when
+/// `do_rescale`), then `(v - image_mean) / image_std` for its channel (when `do_normalize`).
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct PixelScale {
+    rescale: Option<f64>,
+    /// Mean and std per channel.
+    normalize: Option<([f32; 3], [f32; 3])>,
+}
+
+impl PixelScale {
+    /// Reads `do_rescale` (default true), `rescale_factor` (1/255), `do_normalize` (true), `image_mean` and
+    /// `image_std` (three numbers or one; default OpenAI CLIP's). A zero in `image_std` is an
+    /// [`Error::ModelFile`], as is a value of the wrong type.
+    pub(crate) fn read(keys: &Keys<'_>) -> Result<Self, Error> {
+        let rescale = if keys.bool_or("do_rescale", true)? {
+            Some(keys.f64_or("rescale_factor", 1.0 / 255.0)?)
+        } else {
+            None
+        };
+        let normalize = if keys.bool_or("do_normalize", true)? {
+            let mean = three(keys, "image_mean", CLIP_MEAN)?;
+            let std = three(keys, "image_std", CLIP_STD)?;
+            if std.contains(&0.0) {
+                return Err(keys.bad("image_std", "free of zeros"));
+            }
+            Some((mean, std))
+        } else {
+            None
+        };
+        Ok(PixelScale { rescale, normalize })
+    }
+
+    /// The value of `byte` in `channel` (0 red, 1 green, 2 blue).
+    pub(crate) fn value(&self, byte: u8, channel: usize) -> f32 {
+        let mut v = match self.rescale {
+            Some(f) => (f64::from(byte) * f) as f32,
+            None => f32::from(byte),
+        };
+        if let Some((mean, std)) = &self.normalize {
+            v = (v - mean[channel]) / std[channel];
+        }
+        v
+    }
+}
+
+/// Three numbers (one per channel) or one for all, at `key`; `default` when absent.
+fn three(keys: &Keys<'_>, key: &str, default: [f32; 3]) -> Result<[f32; 3], Error> {
+    let Some(v) = keys.get(key) else {
+        return Ok(default);
+    };
+    let bad = || keys.bad(key, "three numbers (or one)");
+    match v {
+        Value::Number(n) => n.as_f64().map(|x| [x as f32; 3]).ok_or_else(bad),
+        Value::Array(items) if items.len() == 3 => {
+            let mut out = [0.0f32; 3];
+            for (o, item) in out.iter_mut().zip(items) {
+                *o = item.as_f64().ok_or_else(bad)? as f32;
+            }
+            Ok(out)
+        }
+        _ => Err(bad()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::Path;
+
+    fn keys_of(json: &Value) -> Keys<'_> {
+        Keys {
+            path: Path::new("preprocessor_config.json"),
+            prefix: "",
+            object: json,
+        }
+    }
+
+    #[test]
+    fn pixel_values_are_rescaled_then_normalized_per_channel() {
+        let json =
+            serde_json::json!({"image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.25, 1.0]});
+        let scale = PixelScale::read(&keys_of(&json)).unwrap();
+        assert_eq!(scale.value(255, 0), 1.0, "(1 - 0.5) / 0.5");
+        assert_eq!(scale.value(0, 1), -2.0, "(0 - 0.5) / 0.25");
+        assert_eq!(scale.value(255, 2), 0.5, "(1 - 0.5) / 1");
+        let json = serde_json::json!({"do_rescale": false, "do_normalize": false});
+        let raw = PixelScale::read(&keys_of(&json)).unwrap();
+        assert_eq!(raw.value(200, 1), 200.0);
+        let json = serde_json::json!({"do_normalize": false, "rescale_factor": 0.5});
+        assert_eq!(PixelScale::read(&keys_of(&json)).unwrap().value(9, 0), 4.5);
+        let json = serde_json::json!({"image_mean": 0.25, "image_std": 2});
+        let one = PixelScale::read(&keys_of(&json)).unwrap();
+        assert_eq!(
+            one.value(255, 2),
+            0.375,
+            "one number serves all three channels"
+        );
+        let defaults = PixelScale::read(&keys_of(&serde_json::json!({}))).unwrap();
+        assert_eq!(defaults.value(0, 0), -CLIP_MEAN[0] / CLIP_STD[0]);
+    }
+
+    #[test]
+    fn bad_pixel_settings_and_filters_are_typed_errors_naming_the_key() {
+        for (json, needle) in [
+            (
+                serde_json::json!({"image_std": [1, 0, 1]}),
+                "`image_std` must be free of zeros",
+            ),
+            (
+                serde_json::json!({"image_std": 0}),
+                "`image_std` must be free of zeros",
+            ),
+            (
+                serde_json::json!({"image_mean": [1, 2]}),
+                "`image_mean` must be three numbers",
+            ),
+            (
+                serde_json::json!({"image_mean": ["a", 1, 2]}),
+                "`image_mean` must be three numbers",
+            ),
+            (
+                serde_json::json!({"do_rescale": "yes"}),
+                "`do_rescale` must be true or false",
+            ),
+            (
+                serde_json::json!({"rescale_factor": "x"}),
+                "`rescale_factor` must be a number",
+            ),
+        ] {
+            let err = PixelScale::read(&keys_of(&json)).unwrap_err();
+            assert!(matches!(err, Error::ModelFile { .. }), "{json}: {err:?}");
+            assert!(err.to_string().contains(needle), "{json}: {err}");
+        }
+        let no_normalize = serde_json::json!({"do_normalize": false, "image_std": 0});
+        assert!(
+            PixelScale::read(&keys_of(&no_normalize)).is_ok(),
+            "std unused"
+        );
+        for (json, filter) in [
+            (serde_json::json!({}), Filter::Bicubic),
+            (serde_json::json!({"resample": 3}), Filter::Bicubic),
+            (serde_json::json!({"resample": 2}), Filter::Bilinear),
+        ] {
+            assert_eq!(Filter::read(&keys_of(&json)).unwrap(), filter);
+        }
+        for json in [
+            serde_json::json!({"resample": 1}),
+            serde_json::json!({"resample": "x"}),
+        ] {
+            let err = Filter::read(&keys_of(&json)).unwrap_err();
+            assert!(matches!(err, Error::Unsupported { .. }), "{json}: {err:?}");
+        }
+    }
 
     #[test]
     fn resampling_to_the_same_size_changes_nothing_and_constant_images_stay_constant() {

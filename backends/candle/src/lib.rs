@@ -61,6 +61,7 @@
 //! and `metal` and [`CandleBuilder::with_device`].
 #![deny(missing_docs)]
 
+mod folder;
 mod gemma3;
 mod gguf;
 mod imageops;

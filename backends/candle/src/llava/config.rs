@@ -2,81 +2,15 @@
 //! and the tensors that settings imply.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use ambres_core::Error;
-use ambres_core::model::read_folder_json;
 use candle_transformers::models::clip::text_model::Activation;
 use candle_transformers::models::clip::vision_model::ClipVisionConfig;
 use candle_transformers::models::llama;
 use serde_json::Value;
 
-/// Typed look-ups in one JSON object, with errors that name the file and the key.
-pub(crate) struct Keys<'a> {
-    pub(crate) path: &'a Path,
-    pub(crate) prefix: &'static str,
-    pub(crate) object: &'a Value,
-}
-
-impl Keys<'_> {
-    fn bad(&self, key: &str, what: &str) -> Error {
-        Error::model_file(self.path, format!("`{}{key}` must be {what}", self.prefix))
-    }
-
-    pub(crate) fn get(&self, key: &str) -> Option<&Value> {
-        self.object.get(key).filter(|v| !v.is_null())
-    }
-
-    pub(crate) fn usize_or(&self, key: &str, default: usize) -> Result<usize, Error> {
-        match self.get(key) {
-            None => Ok(default),
-            Some(v) => v
-                .as_u64()
-                .and_then(|n| usize::try_from(n).ok())
-                .filter(|&n| n > 0)
-                .ok_or_else(|| self.bad(key, "a positive integer")),
-        }
-    }
-
-    pub(crate) fn f64_or(&self, key: &str, default: f64) -> Result<f64, Error> {
-        match self.get(key) {
-            None => Ok(default),
-            Some(v) => v
-                .as_f64()
-                .filter(|x| x.is_finite())
-                .ok_or_else(|| self.bad(key, "a number")),
-        }
-    }
-
-    pub(crate) fn bool_or(&self, key: &str, default: bool) -> Result<bool, Error> {
-        match self.get(key) {
-            None => Ok(default),
-            Some(v) => v.as_bool().ok_or_else(|| self.bad(key, "true or false")),
-        }
-    }
-
-    pub(crate) fn str_or<'v>(&'v self, key: &str, default: &'v str) -> Result<&'v str, Error> {
-        match self.get(key) {
-            None => Ok(default),
-            Some(v) => v.as_str().ok_or_else(|| self.bad(key, "a string")),
-        }
-    }
-
-    /// One id or a list of ids (`eos_token_id` may be either).
-    pub(crate) fn ids(&self, key: &str) -> Result<Vec<u32>, Error> {
-        let one = |v: &Value| v.as_u64().and_then(|n| u32::try_from(n).ok());
-        match self.get(key) {
-            None => Ok(Vec::new()),
-            Some(Value::Array(items)) => items
-                .iter()
-                .map(|v| one(v).ok_or_else(|| self.bad(key, "a token id or a list of them")))
-                .collect(),
-            Some(v) => one(v)
-                .map(|id| vec![id])
-                .ok_or_else(|| self.bad(key, "a token id or a list of them")),
-        }
-    }
-}
+use crate::folder::{FolderJson, eos_ids};
 
 /// Where the checkpoint stores the three parts (the llava-hf naming of `transformers` before 4.52, or the
 /// later one with everything under `model.`).
@@ -135,34 +69,12 @@ impl LlavaConfig {
     /// `CLIPVisionConfig`), as `transformers` does; real llava-hf configs rely on them. The `text_config` and
     /// `vision_config` objects themselves are required.
     pub(crate) fn read(dir: &Path) -> Result<Self, Error> {
-        let path = dir.join("config.json");
-        let json = read_folder_json(dir, "config.json")?.ok_or_else(|| {
-            Error::model_file(&path, "missing: a llava-hf folder has config.json")
-        })?;
-        let top = Keys {
-            path: &path,
-            prefix: "",
-            object: &json,
-        };
-        let model_type = top.str_or("model_type", "")?;
-        if model_type != "llava" {
-            return Err(Error::unsupported(format!(
-                "model_type `{model_type}` ({}): the candle LLaVA loader reads `llava` (LLaVA-1.5, llava-hf)",
-                path.display()
-            )));
-        }
-        let section = |key: &'static str, prefix: &'static str| {
-            json.get(key)
-                .filter(|v| v.is_object())
-                .map(|object| Keys {
-                    path: &path,
-                    prefix,
-                    object,
-                })
-                .ok_or_else(|| Error::model_file(&path, format!("missing key `{key}` (an object)")))
-        };
-        let t = section("text_config", "text_config.")?;
-        let v = section("vision_config", "vision_config.")?;
+        let config = FolderJson::required(dir, "config.json", "llava-hf")?;
+        config.require_model_type("llava", "LLaVA", "LLaVA-1.5, llava-hf")?;
+        let path = config.path.as_path();
+        let top = config.keys();
+        let t = config.section("text_config", "text_config.")?;
+        let v = config.section("vision_config", "vision_config.")?;
 
         let text_type = t.str_or("model_type", "llama")?;
         if text_type != "llama" {
@@ -181,7 +93,7 @@ impl LlavaConfig {
         let hidden = t.usize_or("hidden_size", 4096)?;
         if hidden % heads != 0 || (hidden / heads) % 2 != 0 {
             return Err(Error::model_file(
-                &path,
+                path,
                 format!(
                     "text_config.hidden_size {hidden} does not split into {heads} heads of even width"
                 ),
@@ -190,7 +102,7 @@ impl LlavaConfig {
         let kv_heads = t.usize_or("num_key_value_heads", heads)?;
         if heads % kv_heads != 0 {
             return Err(Error::model_file(
-                &path,
+                path,
                 format!(
                     "text_config.num_key_value_heads {kv_heads} does not divide num_attention_heads {heads}"
                 ),
@@ -242,7 +154,7 @@ impl LlavaConfig {
         let vision_heads = v.usize_or("num_attention_heads", 12)?;
         if vision_width % vision_heads != 0 {
             return Err(Error::model_file(
-                &path,
+                path,
                 format!(
                     "vision_config.hidden_size {vision_width} does not split into {vision_heads} heads"
                 ),
@@ -252,7 +164,7 @@ impl LlavaConfig {
         let patch_size = v.usize_or("patch_size", 32)?;
         if image_size % patch_size != 0 {
             return Err(Error::model_file(
-                &path,
+                path,
                 format!(
                     "vision_config.image_size {image_size} is not a multiple of patch_size {patch_size}"
                 ),
@@ -296,7 +208,7 @@ impl LlavaConfig {
         };
         if !(1..=layers).contains(&index) {
             return Err(Error::model_file(
-                &path,
+                path,
                 format!(
                     "vision_feature_layer {feature_layer} picks hidden state {index} of a {layers}-layer tower \
                      (1..={layers} are layer outputs; 0, the embeddings, is not supported)"
@@ -313,27 +225,13 @@ impl LlavaConfig {
                 )));
             }
         };
-        let image_token = match top.get("image_token_index").or(top.get("image_token_id")) {
-            None => 32000,
-            Some(v) => v
-                .as_u64()
-                .and_then(|n| u32::try_from(n).ok())
-                .ok_or_else(|| top.bad("image_token_index", "a token id"))?,
-        };
-        let mut eos = t.ids("eos_token_id")?;
-        let generation_path = dir.join("generation_config.json");
-        if let Some(generation) = read_folder_json(dir, "generation_config.json")? {
-            let g = Keys {
-                path: &generation_path,
-                prefix: "",
-                object: &generation,
-            };
-            for id in g.ids("eos_token_id")? {
-                if !eos.contains(&id) {
-                    eos.push(id);
-                }
-            }
-        }
+        // `image_token_index`, or the later configs' `image_token_id`.
+        let image_token_key = ["image_token_index", "image_token_id"]
+            .into_iter()
+            .find(|key| top.get(key).is_some())
+            .unwrap_or("image_token_index");
+        let image_token = top.id_or(image_token_key, 32000)?;
+        let eos = eos_ids(dir, &t)?;
         Ok(LlavaConfig {
             text,
             vision,
@@ -450,70 +348,5 @@ impl LlavaConfig {
             }
         }
         Ok(naming)
-    }
-}
-
-/// The safetensors files of a folder (never empty): the shards listed by `model.safetensors.index.json`,
-/// else `model.safetensors`. An index that lists no shards is an [`Error::ModelFile`].
-pub(crate) fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, Error> {
-    let index_path = dir.join("model.safetensors.index.json");
-    if let Some(index) = read_folder_json(dir, "model.safetensors.index.json")? {
-        let map = index
-            .get("weight_map")
-            .and_then(Value::as_object)
-            .ok_or_else(|| {
-                Error::model_file(&index_path, "missing key `weight_map` (an object)")
-            })?;
-        let mut files: Vec<PathBuf> = Vec::new();
-        for file in map.values() {
-            let name = file.as_str().ok_or_else(|| {
-                Error::model_file(&index_path, "`weight_map` values must be file names")
-            })?;
-            let path = dir.join(name);
-            if !files.contains(&path) {
-                files.push(path);
-            }
-        }
-        if files.is_empty() {
-            return Err(Error::model_file(
-                &index_path,
-                "`weight_map` lists no shards (an empty object)",
-            ));
-        }
-        for path in &files {
-            if !path.is_file() {
-                return Err(Error::model_file(
-                    path,
-                    "missing: model.safetensors.index.json lists it",
-                ));
-            }
-        }
-        return Ok(files);
-    }
-    let single = dir.join("model.safetensors");
-    if !single.is_file() {
-        return Err(Error::model_file(
-            &single,
-            "missing: no model.safetensors or model.safetensors.index.json in the folder",
-        ));
-    }
-    Ok(vec![single])
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn an_index_that_lists_no_shards_is_a_model_file_error() {
-        let dir = tempfile::tempdir().unwrap();
-        std::fs::write(
-            dir.path().join("model.safetensors.index.json"),
-            r#"{"weight_map": {}}"#,
-        )
-        .unwrap();
-        let err = weight_files(dir.path()).unwrap_err();
-        assert!(matches!(err, Error::ModelFile { .. }), "{err:?}");
-        assert!(err.to_string().contains("lists no shards"), "{err}");
     }
 }

@@ -1,32 +1,26 @@
 //! LLaVA-1.5 from a Hugging Face (llava-hf) safetensors folder: [`LlavaBuilder`] → [`LlavaModel`].
 
-pub(crate) mod config;
-pub(crate) mod preprocess;
+mod config;
+mod preprocess;
 mod session;
 mod vision;
 
-use std::collections::HashMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use ambres_core::Error;
 use ambres_core::decoding::Vocabulary;
-use ambres_core::model::{
-    Capabilities, ChatTemplate, LocalVlm, Message, TokenModel, read_folder_json,
-};
+use ambres_core::model::{Capabilities, ChatTemplate, LocalVlm, Message, TokenModel};
 use ambres_core::scene::Observation;
 use ambres_core::segment::EmbeddingCache;
-use candle_core::safetensors::MmapedSafetensors;
-use candle_core::{DType, Device, Tensor};
-use candle_nn::VarBuilder;
+use candle_core::{Device, Tensor};
 use candle_transformers::models::llama::{Cache, Llama};
-use serde_json::Value;
 use tokenizers::Tokenizer;
 
-use crate::model::DEFAULT_BATCH_SIZE;
+use crate::folder::{FolderSettings, FolderTokenizer, Weights, folder_builder_setters, load_error};
 use crate::runtime::{Snapshots, candle_error};
-use config::{LlavaConfig, Naming, weight_files};
+use config::{LlavaConfig, Naming};
 use preprocess::Preprocess;
 pub use session::LlavaSession;
 use vision::VisionTower;
@@ -45,68 +39,22 @@ pub const DEFAULT_IMAGE_CACHE: usize = 4;
 #[derive(Clone, Debug)]
 #[must_use]
 pub struct LlavaBuilder {
-    dir: PathBuf,
-    chat_template: Option<String>,
-    context_size: Option<usize>,
-    batch_size: usize,
-    reuse_kv_cache: bool,
-    image_cache: usize,
-    device: Device,
+    settings: FolderSettings,
 }
 
 impl LlavaBuilder {
     /// A builder for the model folder `dir`.
     pub fn new(dir: impl Into<PathBuf>) -> Self {
         LlavaBuilder {
-            dir: dir.into(),
-            chat_template: None,
-            context_size: None,
-            batch_size: DEFAULT_BATCH_SIZE,
-            reuse_kv_cache: true,
-            image_cache: DEFAULT_IMAGE_CACHE,
-            device: Device::Cpu,
+            settings: FolderSettings::new(dir.into(), DEFAULT_IMAGE_CACHE),
         }
     }
 
-    /// Overrides the chat template (Jinja text). Default: the folder's (`chat_template.jinja`,
-    /// `chat_template.json` or `tokenizer_config.json`).
-    pub fn with_chat_template(mut self, template: impl Into<String>) -> Self {
-        self.chat_template = Some(template.into());
-        self
-    }
-
-    /// The most positions a prompt (each image taking its features' rows) plus its reply may take. Default
-    /// and cap: `text_config.max_position_embeddings`.
-    pub fn with_context_size(mut self, positions: usize) -> Self {
-        self.context_size = Some(positions);
-        self
-    }
-
-    /// Positions per forward pass while evaluating a prompt. Default [`DEFAULT_BATCH_SIZE`].
-    pub fn with_batch_size(mut self, positions: usize) -> Self {
-        self.batch_size = positions;
-        self
-    }
-
-    /// Whether a new session continues from a sequence an earlier one evaluated when that sequence is a
-    /// prefix of its prompt (tokens and image ids). Default `true`.
-    pub fn with_reuse_kv_cache(mut self, reuse: bool) -> Self {
-        self.reuse_kv_cache = reuse;
-        self
-    }
-
-    /// How many images' features are kept, by `Observation::id` (0: encode every time). Default
-    /// [`DEFAULT_IMAGE_CACHE`].
-    pub fn with_image_cache(mut self, images: usize) -> Self {
-        self.image_cache = images;
-        self
-    }
-
-    /// The device to run on. Default the CPU.
-    pub fn with_device(mut self, device: Device) -> Self {
-        self.device = device;
-        self
-    }
+    folder_builder_setters!(
+        positions: "each image taking its features' rows",
+        cached: "features",
+        default_cache: "DEFAULT_IMAGE_CACHE"
+    );
 
     /// Reads the folder, checks every tensor the config implies (name and shape) and loads the weights
     /// (memory-mapped; F32 on the CPU).
@@ -120,131 +68,45 @@ impl LlavaBuilder {
     /// [`Error::Config`] for bad builder settings or a template that does not render;
     /// [`Error::Vocabulary`] for a tokenizer without an end-of-sequence token.
     pub fn build(self) -> Result<LlavaModel, Error> {
-        if self.batch_size == 0 {
-            return Err(Error::config("batch_size must be at least 1"));
-        }
-        if self.context_size.is_some_and(|n| n < 2) {
-            return Err(Error::config("context_size must be at least 2"));
-        }
-        let dir = &self.dir;
-        if !dir.is_dir() {
-            return Err(Error::model_file(dir, "not a folder"));
-        }
+        let settings = self.settings;
+        settings.check()?;
+        let dir = &settings.dir;
         let config = LlavaConfig::read(dir)?;
         let preprocess = Preprocess::read(dir, config.vision.image_size)?;
+        let text = FolderTokenizer::read(&settings, &config.eos, "LlavaBuilder")?;
+        let marker = text.token_text(config.image_token, "image token")?;
 
-        let tokenizer_path = dir.join("tokenizer.json");
-        let tokenizer_json = std::fs::read(&tokenizer_path).map_err(|e| {
-            Error::model_file(&tokenizer_path, format!("cannot read the tokenizer: {e}"))
-        })?;
-        let tokenizer = Tokenizer::from_bytes(&tokenizer_json).map_err(|e| {
-            Error::model_file(
-                &tokenizer_path,
-                format!("the tokenizers crate cannot read it: {e}"),
-            )
-        })?;
-        let marker = tokenizer.id_to_token(config.image_token).ok_or_else(|| {
-            Error::model_file(
-                &tokenizer_path,
-                format!(
-                    "the image token {} (config.json) is not in the tokenizer",
-                    config.image_token
-                ),
-            )
-        })?;
-        let tokenizer_config = read_folder_json(dir, "tokenizer_config.json")?.unwrap_or_default();
-        let token_text = |key: &str| special_token_text(&tokenizer_config, key);
-        let mut eos = config.eos.clone();
-        if let Some(id) = token_text("eos_token").and_then(|t| tokenizer.token_to_id(&t))
-            && !eos.contains(&id)
-        {
-            eos.push(id);
-        }
-        let vocabulary = Vocabulary::from_tokenizer_json(&tokenizer_json)?;
-        let vocabulary = if eos.is_empty() {
-            vocabulary
-        } else {
-            vocabulary.with_eos(eos)?
-        };
-        let (source, origin) = match &self.chat_template {
-            Some(text) => (text.clone(), "override".to_owned()),
-            None => ChatTemplate::source_in_folder(dir)?.ok_or_else(|| {
-                Error::config(format!(
-                    "{} has no chat template (no chat_template.jinja, chat_template.json or `chat_template` in \
-                     tokenizer_config.json); set one with LlavaBuilder::with_chat_template",
-                    dir.display()
-                ))
-            })?,
-        };
-        let template = ChatTemplate::new(
-            &source,
-            &token_text("bos_token").unwrap_or_default(),
-            &token_text("eos_token").unwrap_or_default(),
-            origin,
-        )?;
-
-        let files = weight_files(dir)?;
-        // SAFETY: the files are memory-mapped read-only; like every safetensors loader, this relies on no
-        // one changing them while the model is loaded.
-        let stored = unsafe { MmapedSafetensors::multi(&files) }.map_err(|e| {
-            Error::model_file(&files[0], format!("not a readable safetensors file: {e}"))
-        })?;
-        let shapes: HashMap<String, Vec<usize>> = stored
-            .tensors()
-            .into_iter()
-            .map(|(name, view)| (name, view.shape().to_vec()))
-            .collect();
-        let naming = config.check_tensors(&shapes, &files[0])?;
-        let vb = VarBuilder::from_backend(Box::new(stored), DType::F32, self.device.clone());
+        let weights = Weights::map(dir)?;
+        let naming = config.check_tensors(&weights.shapes, weights.origin())?;
+        let (vb, origin) = weights.into_var_builder(&settings.device);
         let vb = match naming {
             Naming::Classic => vb,
             Naming::Nested => vb.rename_f(move |name| Naming::Nested.stored(name)),
         };
-        let load_error = |e: candle_core::Error| {
-            Error::model_file(&files[0], format!("candle could not load the weights: {e}"))
-        };
-        let llama = Llama::load(vb.pp("language_model"), &config.text).map_err(load_error)?;
-        let vision = VisionTower::load(&vb, &config).map_err(load_error)?;
-        let max_positions = config.text.max_position_embeddings;
-        let context_size = self
-            .context_size
-            .unwrap_or(max_positions)
-            .min(max_positions);
-        let name = format!(
-            "candle:{}",
-            dir.file_name()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_else(|| "llava".into())
-        );
+        let llama =
+            Llama::load(vb.pp("language_model"), &config.text).map_err(load_error(&origin))?;
+        let vision = VisionTower::load(&vb, &config).map_err(load_error(&origin))?;
+        let context_size = settings.context_size(config.text.max_position_embeddings);
         Ok(LlavaModel {
             inner: Arc::new(LlavaShared {
-                name,
-                dir: self.dir.clone(),
+                name: settings.model_name("", "llava"),
                 config,
                 preprocess,
                 llama,
                 vision,
-                vocabulary: Arc::new(vocabulary),
-                template,
+                vocabulary: Arc::new(text.vocabulary),
+                template: text.template,
                 marker,
-                bos: token_text("bos_token").and_then(|t| tokenizer.token_to_id(&t)),
-                tokenizer,
-                features: EmbeddingCache::new(self.image_cache),
-                snapshots: Snapshots::new(self.reuse_kv_cache),
+                bos: text.bos,
+                tokenizer: text.tokenizer,
+                features: EmbeddingCache::new(settings.image_cache),
+                snapshots: Snapshots::new(settings.reuse_kv_cache),
                 context_size,
-                batch_size: self.batch_size,
-                device: self.device,
+                batch_size: settings.batch_size,
+                device: settings.device,
+                dir: settings.dir,
             }),
         })
-    }
-}
-
-/// The text of a special token in `tokenizer_config.json` (a string or an `{content}` object).
-pub(crate) fn special_token_text(tokenizer_config: &Value, key: &str) -> Option<String> {
-    match tokenizer_config.get(key)? {
-        Value::String(s) => Some(s.clone()),
-        Value::Object(o) => o.get("content").and_then(Value::as_str).map(str::to_owned),
-        _ => None,
     }
 }
 

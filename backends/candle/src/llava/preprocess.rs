@@ -11,21 +11,15 @@
 use std::path::Path;
 
 use ambres_core::Error;
-use ambres_core::model::read_folder_json;
 use image::RgbImage;
 use serde_json::Value;
 
-use super::config::Keys;
-use crate::imageops::{Filter, resample};
+use crate::folder::{FolderJson, Keys};
+use crate::imageops::{Filter, PixelScale, resample};
 
 /// The most pixels a resize may produce (4096×4096; at `shortest_edge: 336` an aspect ratio up to about
 /// 148:1). Larger resizes are an [`Error::Image`].
 pub(crate) const MAX_RESIZED_PIXELS: u64 = 1 << 24;
-/// OpenAI CLIP's mean and std (`CLIPImageProcessor`'s defaults), written as published.
-#[allow(clippy::excessive_precision)]
-pub(crate) const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
-#[allow(clippy::excessive_precision)]
-pub(crate) const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
 
 /// How the image is resized before the crop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -42,8 +36,7 @@ pub(crate) struct Preprocess {
     pub(crate) resize: Option<(Resize, Filter)>,
     /// Centre crop to (height, width).
     pub(crate) crop: Option<(u32, u32)>,
-    pub(crate) rescale: Option<f64>,
-    pub(crate) normalize: Option<([f32; 3], [f32; 3])>,
+    pub(crate) scale: PixelScale,
     /// The side of the square the vision tower takes.
     pub(crate) side: u32,
 }
@@ -59,77 +52,34 @@ fn positive(path: &Path, key: &str, v: Option<&Value>) -> Result<u32, Error> {
         .ok_or_else(|| Error::model_file(path, format!("`{key}` must be a positive integer")))
 }
 
-pub(crate) fn three(
-    path: &Path,
-    key: &str,
-    v: Option<&Value>,
-    default: [f32; 3],
-) -> Result<[f32; 3], Error> {
-    let Some(v) = v.filter(|v| !v.is_null()) else {
-        return Ok(default);
-    };
-    let bad = || Error::model_file(path, format!("`{key}` must be three numbers (or one)"));
-    match v {
-        Value::Number(n) => n.as_f64().map(|x| [x as f32; 3]).ok_or_else(bad),
-        Value::Array(items) if items.len() == 3 => {
-            let mut out = [0.0f32; 3];
-            for (o, item) in out.iter_mut().zip(items) {
-                *o = item.as_f64().ok_or_else(bad)? as f32;
-            }
-            Ok(out)
-        }
-        _ => Err(bad()),
-    }
-}
-
 impl Preprocess {
     /// Reads `preprocessor_config.json` in `dir` (required) for a tower that takes `side`×`side` images.
     /// Absent keys take `CLIPImageProcessor`'s defaults (resize the shortest edge to 224, bicubic, centre
     /// crop 224, rescale 1/255, CLIP mean and std).
     pub(crate) fn read(dir: &Path, side: usize) -> Result<Self, Error> {
-        let path = dir.join("preprocessor_config.json");
-        let json = read_folder_json(dir, "preprocessor_config.json")?.ok_or_else(|| {
-            Error::model_file(
-                &path,
-                "missing: a llava-hf folder has preprocessor_config.json",
-            )
-        })?;
-        let keys = Keys {
-            path: &path,
-            prefix: "",
-            object: &json,
-        };
+        let config = FolderJson::required(dir, "preprocessor_config.json", "llava-hf")?;
+        let path = config.path.as_path();
+        let keys = config.keys();
         let side = u32::try_from(side)
-            .map_err(|_| Error::model_file(&path, "the vision tower's image size is too large"))?;
+            .map_err(|_| Error::model_file(path, "the vision tower's image size is too large"))?;
         let resize = if keys.bool_or("do_resize", true)? {
-            let filter = match keys.get("resample").map(Value::as_u64) {
-                None => Filter::Bicubic,
-                Some(Some(3)) => Filter::Bicubic,
-                Some(Some(2)) => Filter::Bilinear,
-                Some(other) => {
-                    return Err(Error::unsupported(format!(
-                        "`resample` {} ({}): bilinear (2) and bicubic (3) are supported",
-                        other.map_or("?".to_owned(), |n| n.to_string()),
-                        path.display()
-                    )));
-                }
-            };
+            let filter = Filter::read(&keys)?;
             let size = size_of(&keys, "size")?;
             let resize = match size.as_ref() {
                 None => Resize::ShortestEdge(224),
                 Some(Value::Number(_)) => {
-                    Resize::ShortestEdge(positive(&path, "size", size.as_ref())?)
+                    Resize::ShortestEdge(positive(path, "size", size.as_ref())?)
                 }
                 Some(Value::Object(o)) if o.contains_key("shortest_edge") => Resize::ShortestEdge(
-                    positive(&path, "size.shortest_edge", o.get("shortest_edge"))?,
+                    positive(path, "size.shortest_edge", o.get("shortest_edge"))?,
                 ),
                 Some(Value::Object(o)) => Resize::Exact {
-                    height: positive(&path, "size.height", o.get("height"))?,
-                    width: positive(&path, "size.width", o.get("width"))?,
+                    height: positive(path, "size.height", o.get("height"))?,
+                    width: positive(path, "size.width", o.get("width"))?,
                 },
                 Some(_) => {
                     return Err(Error::model_file(
-                        &path,
+                        path,
                         "`size` must be a number, {shortest_edge} or {height, width}",
                     ));
                 }
@@ -143,16 +93,16 @@ impl Preprocess {
             Some(match crop.as_ref() {
                 None => (224, 224),
                 Some(Value::Number(_)) => {
-                    let n = positive(&path, "crop_size", crop.as_ref())?;
+                    let n = positive(path, "crop_size", crop.as_ref())?;
                     (n, n)
                 }
                 Some(Value::Object(o)) => (
-                    positive(&path, "crop_size.height", o.get("height"))?,
-                    positive(&path, "crop_size.width", o.get("width"))?,
+                    positive(path, "crop_size.height", o.get("height"))?,
+                    positive(path, "crop_size.width", o.get("width"))?,
                 ),
                 Some(_) => {
                     return Err(Error::model_file(
-                        &path,
+                        path,
                         "`crop_size` must be a number or {height, width}",
                     ));
                 }
@@ -160,21 +110,7 @@ impl Preprocess {
         } else {
             None
         };
-        let rescale = if keys.bool_or("do_rescale", true)? {
-            Some(keys.f64_or("rescale_factor", 1.0 / 255.0)?)
-        } else {
-            None
-        };
-        let normalize = if keys.bool_or("do_normalize", true)? {
-            let mean = three(&path, "image_mean", keys.get("image_mean"), CLIP_MEAN)?;
-            let std = three(&path, "image_std", keys.get("image_std"), CLIP_STD)?;
-            if std.contains(&0.0) {
-                return Err(Error::model_file(&path, "`image_std` must not hold a zero"));
-            }
-            Some((mean, std))
-        } else {
-            None
-        };
+        let scale = PixelScale::read(&keys)?;
         let out = match (crop, resize) {
             (Some(c), _) => Some(c),
             (None, Some((Resize::Exact { height, width }, _))) => Some((height, width)),
@@ -182,7 +118,7 @@ impl Preprocess {
         };
         if out != Some((side, side)) {
             return Err(Error::model_file(
-                &path,
+                path,
                 format!(
                     "the preprocessing gives {} images, but the vision tower takes {side}x{side}",
                     out.map_or("variable-size".to_owned(), |(h, w)| format!("{w}x{h}"))
@@ -192,8 +128,7 @@ impl Preprocess {
         Ok(Preprocess {
             resize,
             crop,
-            rescale,
-            normalize,
+            scale,
             side,
         })
     }
@@ -248,14 +183,7 @@ impl Preprocess {
                     [0; 3]
                 };
                 for c in 0..3 {
-                    let mut v = match self.rescale {
-                        Some(f) => (f64::from(pixel[c]) * f) as f32,
-                        None => f32::from(pixel[c]),
-                    };
-                    if let Some((mean, std)) = &self.normalize {
-                        v = (v - mean[c]) / std[c];
-                    }
-                    out[(c * side + y) * side + x] = v;
+                    out[(c * side + y) * side + x] = self.scale.value(pixel[c], c);
                 }
             }
         }

@@ -8,8 +8,7 @@ use ambres_core::Error;
 use candle_nn::Activation;
 use serde_json::Value;
 
-use crate::llava::config::Keys;
-use ambres_core::model::read_folder_json as read_json;
+use crate::folder::{FolderJson, Keys, eos_ids};
 
 /// The vision tower's settings (`vision_config`).
 #[derive(Clone, Debug)]
@@ -89,35 +88,13 @@ impl QwenVlConfig {
     /// Reads `config.json` in `dir`. Absent keys take `Qwen3VLConfig`'s defaults; `text_config` and
     /// `vision_config` themselves are required.
     pub(crate) fn read(dir: &Path) -> Result<Self, Error> {
-        let path = dir.join("config.json");
-        let json = read_json(dir, "config.json")?.ok_or_else(|| {
-            Error::model_file(&path, "missing: a Qwen3-VL folder has config.json")
-        })?;
-        let top = Keys {
-            path: &path,
-            prefix: "",
-            object: &json,
-        };
-        let model_type = top.str_or("model_type", "")?;
-        if model_type != "qwen3_vl" {
-            return Err(Error::unsupported(format!(
-                "model_type `{model_type}` ({}): the candle Qwen-VL loader reads `qwen3_vl` (Qwen3-VL dense)",
-                path.display()
-            )));
-        }
-        let section = |key: &'static str, prefix: &'static str| {
-            json.get(key)
-                .filter(|v| v.is_object())
-                .map(|object| Keys {
-                    path: &path,
-                    prefix,
-                    object,
-                })
-                .ok_or_else(|| Error::model_file(&path, format!("missing key `{key}` (an object)")))
-        };
-        let t = section("text_config", "text_config.")?;
-        let v = section("vision_config", "vision_config.")?;
-        let bad = |what: String| Error::model_file(&path, what);
+        let config = FolderJson::required(dir, "config.json", "Qwen3-VL")?;
+        config.require_model_type("qwen3_vl", "Qwen-VL", "Qwen3-VL dense")?;
+        let path = config.path.as_path();
+        let top = config.keys();
+        let t = config.section("text_config", "text_config.")?;
+        let v = config.section("vision_config", "vision_config.")?;
+        let bad = |what: String| Error::model_file(path, what);
 
         let hidden = t.usize_or("hidden_size", 4096)?;
         let heads = t.usize_or("num_attention_heads", 32)?;
@@ -144,7 +121,7 @@ impl QwenVlConfig {
             .cloned()
             .unwrap_or(Value::Null);
         let rope_keys = Keys {
-            path: &path,
+            path,
             prefix: "text_config.rope_scaling.",
             object: &rope,
         };
@@ -207,7 +184,7 @@ impl QwenVlConfig {
                 "tie_word_embeddings",
                 top.bool_or("tie_word_embeddings", false)?,
             )?,
-            act: activation(&t, "hidden_act", "silu", &path)?,
+            act: activation(&t, "hidden_act", "silu", path)?,
         };
 
         let vhidden = v.usize_or("hidden_size", 1152)?;
@@ -266,7 +243,7 @@ impl QwenVlConfig {
             out_hidden: v.usize_or("out_hidden_size", hidden)?,
             grid_side,
             deepstack,
-            act: activation(&v, "hidden_act", "gelu_pytorch_tanh", &path)?,
+            act: activation(&v, "hidden_act", "gelu_pytorch_tanh", path)?,
         };
         if vision.channels != 3 {
             return Err(Error::unsupported(format!(
@@ -281,34 +258,13 @@ impl QwenVlConfig {
                 vision.out_hidden
             )));
         }
-        let id = |key: &str, default: u32| -> Result<u32, Error> {
-            match top.get(key) {
-                None => Ok(default),
-                Some(v) => v
-                    .as_u64()
-                    .and_then(|n| u32::try_from(n).ok())
-                    .ok_or_else(|| bad(format!("`{key}` must be a token id"))),
-            }
-        };
-        let mut eos = t.ids("eos_token_id")?;
-        if let Some(generation) = read_json(dir, "generation_config.json")? {
-            let g = Keys {
-                path: &dir.join("generation_config.json"),
-                prefix: "",
-                object: &generation,
-            };
-            for e in g.ids("eos_token_id")? {
-                if !eos.contains(&e) {
-                    eos.push(e);
-                }
-            }
-        }
+        let eos = eos_ids(dir, &t)?;
         Ok(QwenVlConfig {
             text,
             vision,
-            image_token: id("image_token_id", 151655)?,
-            vision_start: id("vision_start_token_id", 151652)?,
-            vision_end: id("vision_end_token_id", 151653)?,
+            image_token: top.id_or("image_token_id", 151655)?,
+            vision_start: top.id_or("vision_start_token_id", 151652)?,
+            vision_end: top.id_or("vision_end_token_id", 151653)?,
             eos,
         })
     }

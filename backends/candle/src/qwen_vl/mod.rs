@@ -11,7 +11,6 @@ mod session;
 mod text;
 mod vision;
 
-use std::collections::HashMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -21,16 +20,13 @@ use ambres_core::decoding::Vocabulary;
 use ambres_core::model::{Capabilities, ChatTemplate, LocalVlm, Message, PrefixItem, TokenModel};
 use ambres_core::scene::Observation;
 use ambres_core::segment::EmbeddingCache;
-use candle_core::safetensors::MmapedSafetensors;
-use candle_core::{DType, Device, Tensor};
-use candle_nn::VarBuilder;
+use candle_core::{Device, Tensor};
 use tokenizers::Tokenizer;
 
-use crate::llava::config::{Keys, weight_files};
-use crate::llava::special_token_text;
-use crate::model::DEFAULT_BATCH_SIZE;
+use crate::folder::{
+    FolderJson, FolderSettings, FolderTokenizer, Weights, folder_builder_setters, load_error,
+};
 use crate::runtime::{Snapshots, candle_error};
-use ambres_core::model::read_folder_json as read_json;
 use config::QwenVlConfig;
 use preprocess::Preprocess;
 pub use session::QwenVlSession;
@@ -56,20 +52,13 @@ pub enum VlmFamily {
 /// [`Error::ModelFile`] when `config.json` is missing or not JSON, or `model_type` is not a string;
 /// [`Error::Unsupported`] for another `model_type` (the message names [`SUPPORTED_VLM_FAMILIES`]).
 pub fn vlm_family(dir: &Path) -> Result<VlmFamily, Error> {
-    let path = dir.join("config.json");
-    let json = read_json(dir, "config.json")?
-        .ok_or_else(|| Error::model_file(&path, "missing: a model folder has config.json"))?;
-    let keys = Keys {
-        path: &path,
-        prefix: "",
-        object: &json,
-    };
-    match keys.str_or("model_type", "")? {
+    let config = FolderJson::required(dir, "config.json", "model")?;
+    match config.keys().str_or("model_type", "")? {
         "llava" => Ok(VlmFamily::Llava),
         "qwen3_vl" => Ok(VlmFamily::Qwen3Vl),
         other => Err(Error::unsupported(format!(
             "model_type `{other}` ({}): the candle backend loads vision-language folders of the families {}",
-            path.display(),
+            config.path.display(),
             SUPPORTED_VLM_FAMILIES.join(", ")
         ))),
     }
@@ -89,68 +78,22 @@ pub const DEFAULT_QWEN_IMAGE_CACHE: usize = 4;
 #[derive(Clone, Debug)]
 #[must_use]
 pub struct QwenVlBuilder {
-    dir: PathBuf,
-    chat_template: Option<String>,
-    context_size: Option<usize>,
-    batch_size: usize,
-    reuse_kv_cache: bool,
-    image_cache: usize,
-    device: Device,
+    settings: FolderSettings,
 }
 
 impl QwenVlBuilder {
     /// A builder for the model folder `dir`.
     pub fn new(dir: impl Into<PathBuf>) -> Self {
         QwenVlBuilder {
-            dir: dir.into(),
-            chat_template: None,
-            context_size: None,
-            batch_size: DEFAULT_BATCH_SIZE,
-            reuse_kv_cache: true,
-            image_cache: DEFAULT_QWEN_IMAGE_CACHE,
-            device: Device::Cpu,
+            settings: FolderSettings::new(dir.into(), DEFAULT_QWEN_IMAGE_CACHE),
         }
     }
 
-    /// Overrides the chat template (Jinja text). Default: the folder's (`chat_template.jinja`,
-    /// `chat_template.json` or `tokenizer_config.json`).
-    pub fn with_chat_template(mut self, template: impl Into<String>) -> Self {
-        self.chat_template = Some(template.into());
-        self
-    }
-
-    /// The most positions a prompt (each image taking one per merged patch) plus its reply may take.
-    /// Default and cap: `text_config.max_position_embeddings`.
-    pub fn with_context_size(mut self, positions: usize) -> Self {
-        self.context_size = Some(positions);
-        self
-    }
-
-    /// Positions per forward pass while evaluating a prompt. Default [`DEFAULT_BATCH_SIZE`].
-    pub fn with_batch_size(mut self, positions: usize) -> Self {
-        self.batch_size = positions;
-        self
-    }
-
-    /// Whether a new session continues from a sequence an earlier one evaluated when that sequence is a
-    /// prefix of its prompt (tokens and image ids). Default `true`.
-    pub fn with_reuse_kv_cache(mut self, reuse: bool) -> Self {
-        self.reuse_kv_cache = reuse;
-        self
-    }
-
-    /// How many images' encodings are kept, by `Observation::id` (0: encode every time). Default
-    /// [`DEFAULT_QWEN_IMAGE_CACHE`].
-    pub fn with_image_cache(mut self, images: usize) -> Self {
-        self.image_cache = images;
-        self
-    }
-
-    /// The device to run on. Default the CPU.
-    pub fn with_device(mut self, device: Device) -> Self {
-        self.device = device;
-        self
-    }
+    folder_builder_setters!(
+        positions: "each image taking one per merged patch",
+        cached: "encodings",
+        default_cache: "DEFAULT_QWEN_IMAGE_CACHE"
+    );
 
     /// Reads the folder, checks every tensor the config implies (name and shape) and loads the weights
     /// (memory-mapped; F32 on the CPU).
@@ -164,123 +107,45 @@ impl QwenVlBuilder {
     /// activation); [`Error::Config`] for bad builder settings or a template that does not render;
     /// [`Error::Vocabulary`] for a tokenizer without an end-of-sequence token.
     pub fn build(self) -> Result<QwenVlModel, Error> {
-        if self.batch_size == 0 {
-            return Err(Error::config("batch_size must be at least 1"));
-        }
-        if self.context_size.is_some_and(|n| n < 2) {
-            return Err(Error::config("context_size must be at least 2"));
-        }
-        let dir = &self.dir;
-        if !dir.is_dir() {
-            return Err(Error::model_file(dir, "not a folder"));
-        }
+        let settings = self.settings;
+        settings.check()?;
+        let dir = &settings.dir;
         let config = QwenVlConfig::read(dir)?;
         let preprocess = Preprocess::read(dir, &config.vision)?;
-
-        let tokenizer_path = dir.join("tokenizer.json");
-        let tokenizer_json = std::fs::read(&tokenizer_path).map_err(|e| {
-            Error::model_file(&tokenizer_path, format!("cannot read the tokenizer: {e}"))
-        })?;
-        let tokenizer = Tokenizer::from_bytes(&tokenizer_json).map_err(|e| {
-            Error::model_file(
-                &tokenizer_path,
-                format!("the tokenizers crate cannot read it: {e}"),
-            )
-        })?;
-        let text_of = |id: u32, key: &str| {
-            tokenizer.id_to_token(id).ok_or_else(|| {
-                Error::model_file(
-                    &tokenizer_path,
-                    format!("the {key} {id} (config.json) is not in the tokenizer"),
-                )
-            })
-        };
-        let pad_text = text_of(config.image_token, "image_token_id")?;
+        let text = FolderTokenizer::read(&settings, &config.eos, "QwenVlBuilder")?;
+        let pad_text = text.token_text(config.image_token, "image_token_id")?;
         let marker = format!(
             "{}{pad_text}{}",
-            text_of(config.vision_start, "vision_start_token_id")?,
-            text_of(config.vision_end, "vision_end_token_id")?
+            text.token_text(config.vision_start, "vision_start_token_id")?,
+            text.token_text(config.vision_end, "vision_end_token_id")?
         );
-        let tokenizer_config = read_json(dir, "tokenizer_config.json")?.unwrap_or_default();
-        let token_text = |key: &str| special_token_text(&tokenizer_config, key);
-        let mut eos = config.eos.clone();
-        if let Some(id) = token_text("eos_token").and_then(|t| tokenizer.token_to_id(&t))
-            && !eos.contains(&id)
-        {
-            eos.push(id);
-        }
-        let vocabulary = Vocabulary::from_tokenizer_json(&tokenizer_json)?;
-        let vocabulary = if eos.is_empty() {
-            vocabulary
-        } else {
-            vocabulary.with_eos(eos)?
-        };
-        let (source, origin) = match &self.chat_template {
-            Some(text) => (text.clone(), "override".to_owned()),
-            None => ChatTemplate::source_in_folder(dir)?.ok_or_else(|| {
-                Error::config(format!(
-                    "{} has no chat template (no chat_template.jinja, chat_template.json or `chat_template` in \
-                     tokenizer_config.json); set one with QwenVlBuilder::with_chat_template",
-                    dir.display()
-                ))
-            })?,
-        };
-        let template = ChatTemplate::new(
-            &source,
-            &token_text("bos_token").unwrap_or_default(),
-            &token_text("eos_token").unwrap_or_default(),
-            origin,
-        )?;
 
-        let files = weight_files(dir)?;
-        // SAFETY: the files are memory-mapped read-only; like every safetensors loader, this relies on no
-        // one changing them while the model is loaded.
-        let stored = unsafe { MmapedSafetensors::multi(&files) }.map_err(|e| {
-            Error::model_file(&files[0], format!("not a readable safetensors file: {e}"))
-        })?;
-        let shapes: HashMap<String, Vec<usize>> = stored
-            .tensors()
-            .into_iter()
-            .map(|(name, view)| (name, view.shape().to_vec()))
-            .collect();
-        config.check_tensors(&shapes, &files[0])?;
-        let vb = VarBuilder::from_backend(Box::new(stored), DType::F32, self.device.clone());
-        let load_error = |e: candle_core::Error| {
-            Error::model_file(&files[0], format!("candle could not load the weights: {e}"))
-        };
-        let text = TextModel::load(&config.text, vb.clone()).map_err(load_error)?;
-        let vision =
-            VisionTower::load(&config.vision, vb.pp("model.visual")).map_err(load_error)?;
-        let max_positions = config.text.max_positions;
-        let context_size = self
-            .context_size
-            .unwrap_or(max_positions)
-            .min(max_positions);
-        // The family in the name: core's PointingFormat::for_model picks Qwen3-VL's pointing from it.
-        let name = format!(
-            "candle:qwen3-vl:{}",
-            dir.file_name()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_else(|| "model".into())
-        );
+        let weights = Weights::map(dir)?;
+        config.check_tensors(&weights.shapes, weights.origin())?;
+        let (vb, origin) = weights.into_var_builder(&settings.device);
+        let text_model = TextModel::load(&config.text, vb.clone()).map_err(load_error(&origin))?;
+        let vision = VisionTower::load(&config.vision, vb.pp("model.visual"))
+            .map_err(load_error(&origin))?;
+        let context_size = settings.context_size(config.text.max_positions);
         Ok(QwenVlModel {
             inner: Arc::new(QwenVlShared {
-                name,
-                dir: self.dir.clone(),
+                // The family in the name: core's PointingFormat::for_model picks Qwen3-VL's pointing from it.
+                name: settings.model_name("qwen3-vl:", "model"),
                 config,
                 preprocess,
-                text,
+                text: text_model,
                 vision,
-                vocabulary: Arc::new(vocabulary),
-                template,
+                vocabulary: Arc::new(text.vocabulary),
+                template: text.template,
                 marker,
                 pad_text,
-                tokenizer,
-                encodings: EmbeddingCache::new(self.image_cache),
-                snapshots: Snapshots::new(self.reuse_kv_cache),
+                tokenizer: text.tokenizer,
+                encodings: EmbeddingCache::new(settings.image_cache),
+                snapshots: Snapshots::new(settings.reuse_kv_cache),
                 context_size,
-                batch_size: self.batch_size,
-                device: self.device,
+                batch_size: settings.batch_size,
+                device: settings.device,
+                dir: settings.dir,
             }),
         })
     }

@@ -10,10 +10,8 @@ use image::RgbImage;
 use serde_json::Value;
 
 use super::config::VisionConfig;
-use crate::imageops::{Filter, resample};
-use crate::llava::config::Keys;
-use crate::llava::preprocess::{CLIP_MEAN, CLIP_STD, three};
-use ambres_core::model::read_folder_json as read_json;
+use crate::folder::{FolderJson, Keys};
+use crate::imageops::{Filter, PixelScale, resample};
 
 /// One preprocessed image: `pixel_values` `[patches, channels * temporal * patch * patch]` and its grid.
 #[derive(Clone, Debug, PartialEq)]
@@ -28,8 +26,7 @@ pub(crate) struct Patches {
 pub(crate) struct Preprocess {
     pub(crate) resize: SmartResize,
     filter: Filter,
-    rescale: Option<f64>,
-    normalize: Option<([f32; 3], [f32; 3])>,
+    scale: PixelScale,
     patch: usize,
     temporal: usize,
     merge: usize,
@@ -39,41 +36,22 @@ impl Preprocess {
     /// Reads `preprocessor_config.json` in `dir` (required). Absent keys take `Qwen2VLImageProcessor`'s
     /// defaults; `patch_size`, `temporal_patch_size` and `merge_size` must be the tower's.
     pub(crate) fn read(dir: &Path, vision: &VisionConfig) -> Result<Self, Error> {
-        let path = dir.join("preprocessor_config.json");
-        let json = read_json(dir, "preprocessor_config.json")?.ok_or_else(|| {
-            Error::model_file(
-                &path,
-                "missing: a Qwen3-VL folder has preprocessor_config.json",
-            )
-        })?;
-        let keys = Keys {
-            path: &path,
-            prefix: "",
-            object: &json,
-        };
+        let config = FolderJson::required(dir, "preprocessor_config.json", "Qwen3-VL")?;
+        let path = config.path.as_path();
+        let keys = config.keys();
         if !keys.bool_or("do_resize", true)? {
             return Err(Error::unsupported(format!(
                 "do_resize false ({}): the patches need sides that are multiples of patch_size * merge_size",
                 path.display()
             )));
         }
-        let filter = match keys.get("resample").map(Value::as_u64) {
-            None | Some(Some(3)) => Filter::Bicubic,
-            Some(Some(2)) => Filter::Bilinear,
-            Some(other) => {
-                return Err(Error::unsupported(format!(
-                    "`resample` {} ({}): bilinear (2) and bicubic (3) are supported",
-                    other.map_or("?".to_owned(), |n| n.to_string()),
-                    path.display()
-                )));
-            }
-        };
+        let filter = Filter::read(&keys)?;
         let patch = keys.usize_or("patch_size", 14)?;
         let temporal = keys.usize_or("temporal_patch_size", 2)?;
         let merge = keys.usize_or("merge_size", 2)?;
         if (patch, temporal, merge) != (vision.patch, vision.temporal, vision.merge) {
             return Err(Error::model_file(
-                &path,
+                path,
                 format!(
                     "patch_size {patch}, temporal_patch_size {temporal}, merge_size {merge} are not the vision \
                      tower's ({}, {}, {})",
@@ -85,7 +63,7 @@ impl Preprocess {
         // `max_pixels` (the earlier ones).
         let size = keys.get("size").cloned().unwrap_or(Value::Null);
         let size_keys = Keys {
-            path: &path,
+            path,
             prefix: "size.",
             object: &size,
         };
@@ -98,30 +76,15 @@ impl Preprocess {
             None => keys.usize_or("max_pixels", 28 * 28 * 1280)?,
         };
         let factor = u32::try_from(patch * merge)
-            .map_err(|_| Error::model_file(&path, "patch_size * merge_size is too large"))?;
+            .map_err(|_| Error::model_file(path, "patch_size * merge_size is too large"))?;
         let resize = SmartResize::with_factor(factor, min_pixels as u64, max_pixels as u64)
-            .map_err(|e| Error::model_file(&path, e.to_string()))?;
-        let rescale = if keys.bool_or("do_rescale", true)? {
-            Some(keys.f64_or("rescale_factor", 1.0 / 255.0)?)
-        } else {
-            None
-        };
-        let normalize = if keys.bool_or("do_normalize", true)? {
-            // `Qwen2VLImageProcessor`'s defaults are OpenAI CLIP's; Qwen3-VL's config sets 0.5.
-            let mean = three(&path, "image_mean", keys.get("image_mean"), CLIP_MEAN)?;
-            let std = three(&path, "image_std", keys.get("image_std"), CLIP_STD)?;
-            if std.contains(&0.0) {
-                return Err(Error::model_file(&path, "`image_std` must not hold a zero"));
-            }
-            Some((mean, std))
-        } else {
-            None
-        };
+            .map_err(|e| Error::model_file(path, e.to_string()))?;
+        // `Qwen2VLImageProcessor`'s mean and std default to OpenAI CLIP's; Qwen3-VL's config sets 0.5.
+        let scale = PixelScale::read(&keys)?;
         Ok(Preprocess {
             resize,
             filter,
-            rescale,
-            normalize,
+            scale,
             patch,
             temporal,
             merge,
@@ -158,7 +121,7 @@ impl Preprocess {
                         for c in 0..3 {
                             for y in 0..p {
                                 for x in 0..p {
-                                    let v = self.value(
+                                    let v = self.scale.value(
                                         resized.get_pixel((px + x) as u32, (py + y) as u32).0[c],
                                         c,
                                     );
@@ -177,16 +140,5 @@ impl Preprocess {
             values,
             grid: [1, gh, gw],
         })
-    }
-
-    fn value(&self, byte: u8, channel: usize) -> f32 {
-        let mut v = match self.rescale {
-            Some(f) => (f64::from(byte) * f) as f32,
-            None => f32::from(byte),
-        };
-        if let Some((mean, std)) = &self.normalize {
-            v = (v - mean[channel]) / std[channel];
-        }
-        v
     }
 }
