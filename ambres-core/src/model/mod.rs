@@ -432,29 +432,63 @@ pub struct Capabilities {
     pub(crate) deterministic: bool,
 }
 
+/// One thing a request may need from a backend ([`Capabilities::lacking`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Capability {
+    /// Images in the messages.
+    Images,
+    /// Top log-probabilities (`top_logprobs`).
+    Logprobs,
+    /// A JSON-Schema constraint.
+    JsonSchema,
+    /// A regex constraint.
+    Regex,
+}
+
+impl Capability {
+    /// The [`Error::Unsupported`] for a request that needs this on `model`, which lacks it.
+    pub fn refusal(self, model: &str) -> Error {
+        Error::unsupported(match self {
+            Capability::Images => format!("images: model `{model}` takes text only"),
+            Capability::Logprobs => {
+                format!("log-probabilities: model `{model}` does not give them")
+            }
+            Capability::JsonSchema => {
+                format!("JSON-Schema constraints: model `{model}` does not enforce them")
+            }
+            Capability::Regex => {
+                format!("regex constraints: model `{model}` does not enforce them")
+            }
+        })
+    }
+}
+
 impl Capabilities {
-    /// Refuses with [`Error::Unsupported`] what `request` needs and these capabilities lack: images,
-    /// log-probabilities, a JSON-Schema or a regex constraint. `model` names the backend in the message.
-    /// Backends call it after [`ChatRequest::validate`] and before any work.
-    pub fn check(&self, request: &ChatRequest, model: &str) -> Result<()> {
+    /// The first of images, log-probabilities, a JSON-Schema or a regex constraint that `request` needs
+    /// and these capabilities lack, in that order; `None` when they serve it. For a backend that words its
+    /// own refusal ([`Capabilities::check`] gives the generic one).
+    pub fn lacking(&self, request: &ChatRequest) -> Option<Capability> {
         if request.has_images() && !self.images {
-            return Err(Error::unsupported(format!(
-                "images: model `{model}` takes text only"
-            )));
+            return Some(Capability::Images);
         }
         if request.top_logprobs.is_some() && !self.logprobs {
-            return Err(Error::unsupported(format!(
-                "log-probabilities: model `{model}` does not give them"
-            )));
+            return Some(Capability::Logprobs);
         }
         match &request.constraint {
-            Some(Constraint::JsonSchema(_)) if !self.json_schema => Err(Error::unsupported(
-                format!("JSON-Schema constraints: model `{model}` does not enforce them"),
-            )),
-            Some(Constraint::Regex(_)) if !self.regex => Err(Error::unsupported(format!(
-                "regex constraints: model `{model}` does not enforce them"
-            ))),
-            _ => Ok(()),
+            Some(Constraint::JsonSchema(_)) if !self.json_schema => Some(Capability::JsonSchema),
+            Some(Constraint::Regex(_)) if !self.regex => Some(Capability::Regex),
+            _ => None,
+        }
+    }
+
+    /// Refuses with [`Error::Unsupported`] what `request` needs and these capabilities lack
+    /// ([`Capabilities::lacking`], [`Capability::refusal`]). `model` names the backend in the message.
+    /// Backends call it after [`ChatRequest::validate`] and before any work.
+    pub fn check(&self, request: &ChatRequest, model: &str) -> Result<()> {
+        match self.lacking(request) {
+            Some(lacking) => Err(lacking.refusal(model)),
+            None => Ok(()),
         }
     }
 
@@ -593,5 +627,56 @@ pub trait TokenSession: Send {
     /// tokens of text a constraint forces.
     fn accept_many(&mut self, tokens: &[u32]) -> Result<()> {
         tokens.iter().try_for_each(|&token| self.accept(token))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn refusal(caps: Capabilities, request: &ChatRequest) -> String {
+        match caps.check(request, "m") {
+            Err(Error::Unsupported { what }) => what,
+            other => panic!("expected Error::Unsupported, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_request_lacks_the_first_capability_it_needs_in_order() {
+        let image = Arc::new(Observation::new(image::RgbImage::new(2, 2)).unwrap());
+        let everything = ChatRequest::new(vec![Message::user_with_image(image, "look")])
+            .with_top_logprobs(1)
+            .with_constraint(Constraint::Regex("a".into()));
+        let mut caps = Capabilities::default();
+        assert_eq!(caps.lacking(&everything), Some(Capability::Images));
+        assert_eq!(
+            refusal(caps, &everything),
+            "images: model `m` takes text only"
+        );
+        caps = caps.with_images(true);
+        assert_eq!(caps.lacking(&everything), Some(Capability::Logprobs));
+        assert_eq!(
+            refusal(caps, &everything),
+            "log-probabilities: model `m` does not give them"
+        );
+        caps = caps.with_logprobs(true);
+        assert_eq!(caps.lacking(&everything), Some(Capability::Regex));
+        assert_eq!(
+            refusal(caps, &everything),
+            "regex constraints: model `m` does not enforce them"
+        );
+        caps = caps.with_regex(true);
+        assert_eq!(caps.lacking(&everything), None);
+        assert!(caps.check(&everything, "m").is_ok());
+
+        let schema = ChatRequest::new(vec![Message::user("hi")]).with_constraint(
+            Constraint::JsonSchema(serde_json::json!({"type": "integer"})),
+        );
+        assert_eq!(caps.lacking(&schema), Some(Capability::JsonSchema));
+        assert_eq!(
+            refusal(caps, &schema),
+            "JSON-Schema constraints: model `m` does not enforce them"
+        );
+        assert_eq!(caps.with_json_schema(true).lacking(&schema), None);
     }
 }

@@ -4,8 +4,9 @@ use std::fmt;
 use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
-use ambres_core::decoding::Constraint;
-use ambres_core::model::{Capabilities, ChatReply, ChatRequest, Content, FinishReason, Vlm};
+use ambres_core::model::{
+    Capabilities, Capability, ChatReply, ChatRequest, Content, FinishReason, Vlm,
+};
 use ambres_core::{Error, Result};
 use async_trait::async_trait;
 use bytes::Bytes;
@@ -329,42 +330,41 @@ impl HttpVlm {
             .and_then(|body| serde_json::from_slice(&body).ok()))
     }
 
-    /// `Error::Unsupported` for what the fixed capabilities lack, saying why for this client: images off,
-    /// log-probabilities or regexes not given by the kind, or not known because no kind was set. This is
-    /// the whole of `Capabilities::check` for this client (JSON Schemas are always enforced, see
-    /// `capabilities_of`), with reasons in place of its generic messages.
+    /// `Error::Unsupported` for what the fixed capabilities lack (core's `Capabilities::lacking`, the one
+    /// check every backend makes), saying why for this client: images off, log-probabilities or regexes not
+    /// given by the kind, or not known because no kind was set. Anything else it lacks gets core's generic
+    /// message (none today: JSON Schemas are always enforced, see `capabilities_of`).
     fn refuse_unserved(&self, request: &ChatRequest) -> Result<()> {
-        let caps = self.capabilities;
         let unknown = "this client was built without a server kind, so it could not know before the \
                        first request; set with_server_kind (AMBRES_HTTP_SERVER_KIND) or build it with \
                        HttpVlmBuilder::connect, which detects first";
-        if request.has_images() && !caps.images() {
-            return Err(Error::unsupported(
+        let target = &self.endpoints.target;
+        match self.capabilities.lacking(request) {
+            None => Ok(()),
+            Some(Capability::Images) => Err(Error::unsupported(
                 "images: this server's model is configured as text-only (with_image_input(false))",
-            ));
+            )),
+            Some(Capability::Logprobs) => {
+                let why = match (self.logprobs, self.known_kind) {
+                    (Some(false), _) => "configured with with_logprobs(Some(false))".to_string(),
+                    (_, Some(kind)) => format!("this {kind} server does not give them"),
+                    (_, None) => unknown.to_string(),
+                };
+                Err(Error::unsupported(format!(
+                    "log-probabilities from {target}: {why}"
+                )))
+            }
+            Some(Capability::Regex) => {
+                let why = match self.known_kind {
+                    Some(kind) => format!("a {kind} server does not enforce them (only vLLM does)"),
+                    None => unknown.to_string(),
+                };
+                Err(Error::unsupported(format!(
+                    "regex constraints on {target}: {why}"
+                )))
+            }
+            Some(other) => Err(other.refusal(&self.name())),
         }
-        if request.top_logprobs().is_some() && !caps.logprobs() {
-            let why = match (self.logprobs, self.known_kind) {
-                (Some(false), _) => "configured with with_logprobs(Some(false))".to_string(),
-                (_, Some(kind)) => format!("this {kind} server does not give them"),
-                (_, None) => unknown.to_string(),
-            };
-            return Err(Error::unsupported(format!(
-                "log-probabilities from {}: {why}",
-                self.endpoints.target
-            )));
-        }
-        if matches!(request.constraint(), Some(Constraint::Regex(_))) && !caps.regex() {
-            let why = match self.known_kind {
-                Some(kind) => format!("a {kind} server does not enforce them (only vLLM does)"),
-                None => unknown.to_string(),
-            };
-            return Err(Error::unsupported(format!(
-                "regex constraints on {}: {why}",
-                self.endpoints.target
-            )));
-        }
-        Ok(())
     }
 
     fn secret(&self) -> Option<&str> {
