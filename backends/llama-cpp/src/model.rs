@@ -33,10 +33,11 @@ pub enum KvCache {
     /// significant bits as they are stored.
     #[default]
     F16,
-    /// Single precision: keys and values exactly as computed, twice the memory of F16. Only with
-    /// [`FlashAttention::Disabled`]: then the attention is F32 throughout, as candle's is. llama.cpp's
-    /// flash-attention graph casts F32 keys and values to F16 before its kernel, so with flash attention
-    /// this computes what [`KvCache::F16`] does.
+    /// Single precision: keys and values exactly as computed, twice the memory of F16, and the attention
+    /// F32 throughout, as candle's is. Never with flash attention: llama.cpp's flash-attention graph casts
+    /// F32 keys and values to F16 before its kernel, so that pair would silently compute what
+    /// [`KvCache::F16`] does; [`FlashAttention::Enabled`] with it is an [`Error::Config`] at build, and
+    /// [`FlashAttention::Auto`] with it turns flash attention off.
     F32,
 }
 
@@ -46,11 +47,13 @@ pub enum KvCache {
 #[non_exhaustive]
 pub enum FlashAttention {
     /// llama.cpp decides (its default): on where the device supports it, which includes every CPU. The
-    /// kernel reads F16 keys and values (an F32 cache is cast to F16 first); on the CPU its one-row kernel
-    /// (generation) also rounds the query to F16 and accumulates the weighted values in F16.
+    /// kernel reads F16 keys and values; on the CPU its one-row kernel (generation) also rounds the query
+    /// to F16 and accumulates the weighted values in F16. With [`KvCache::F32`] this backend decides
+    /// instead: off ([`FlashAttention::Disabled`]), since an F32 cache asks for F32 attention, which the
+    /// kernel would not compute.
     #[default]
     Auto,
-    /// Always the fused kernel.
+    /// Always the fused kernel. Not with [`KvCache::F32`] (an [`Error::Config`] at build).
     Enabled,
     /// Separate matrix products and softmax (F32 scores and softmax; with an F16 cache the products round
     /// the query and the attention weights to F16, with an F32 cache nothing is rounded).
@@ -107,16 +110,16 @@ impl LlamaCppBuilder {
     }
 
     /// The number type of the KV cache (keys and values alike). Default [`KvCache::F16`], llama.cpp's own
-    /// default. [`KvCache::F32`] doubles the cache's memory and, with [`FlashAttention::Disabled`] (it
-    /// has no effect with flash attention), makes the attention F32 like candle's: the setting for
-    /// comparing the two backends' numbers.
+    /// default. [`KvCache::F32`] doubles the cache's memory and makes the attention F32 like candle's:
+    /// the setting for comparing the two backends' numbers. It runs without flash attention (with
+    /// [`FlashAttention::Auto`] that is what it gets; [`FlashAttention::Enabled`] is refused at build).
     pub fn with_kv_cache(mut self, kv_cache: KvCache) -> Self {
         self.kv_cache = kv_cache;
         self
     }
 
     /// llama.cpp's flash-attention policy. Default [`FlashAttention::Auto`], llama.cpp's own default (on
-    /// for the CPU).
+    /// for the CPU), except with [`KvCache::F32`] (off).
     pub fn with_flash_attention(mut self, policy: FlashAttention) -> Self {
         self.flash_attention = policy;
         self
@@ -186,6 +189,19 @@ impl LlamaCppBuilder {
         self
     }
 
+    /// The flash-attention policy llama.cpp gets: the setting, with an F32 cache only where it is off.
+    fn flash_attention_policy(&self) -> Result<FlashAttention, Error> {
+        match (self.kv_cache, self.flash_attention) {
+            (KvCache::F32, FlashAttention::Enabled) => Err(Error::config(
+                "kv_cache F32 with flash attention enabled: llama.cpp's flash-attention kernel casts an \
+                 F32 cache to F16, so it would compute what an F16 cache does; use FlashAttention::Disabled \
+                 (or Auto, which turns it off for an F32 cache), or KvCache::F16",
+            )),
+            (KvCache::F32, FlashAttention::Auto) => Ok(FlashAttention::Disabled),
+            (_, policy) => Ok(policy),
+        }
+    }
+
     fn check_settings(&self) -> Result<(NonZeroU32, u32, i32), Error> {
         let context = NonZeroU32::new(self.context_size)
             .ok_or_else(|| Error::config("context_size must be at least 1"))?;
@@ -198,6 +214,7 @@ impl LlamaCppBuilder {
             None => std::thread::available_parallelism().map_or(1, |n| n.get() as u32),
         };
         let threads = i32::try_from(threads).map_err(|_| Error::config("threads is too large"))?;
+        self.flash_attention_policy()?;
         Ok((context, self.batch_size, threads))
     }
 
@@ -205,7 +222,8 @@ impl LlamaCppBuilder {
     /// [`LlamaCppModel`] (it is a cheap `Arc` clone).
     ///
     /// # Errors
-    /// [`Error::Config`] for invalid settings (a LoRA scale that is not finite) or an unusable chat template;
+    /// [`Error::Config`] for invalid settings (a LoRA scale that is not finite, [`KvCache::F32`] with
+    /// [`FlashAttention::Enabled`]) or an unusable chat template;
     /// [`Error::ModelFile`] for a missing or unreadable file, a file that is not GGUF, an architecture that
     /// cannot generate text, a projector that is not one or does not match the model, a LoRA adapter that is
     /// not one, is for another architecture, or whose tensors do not fit the model; [`Error::Unsupported`]
@@ -266,7 +284,7 @@ impl LlamaCppBuilder {
             .with_n_threads_batch(threads)
             .with_type_k(self.kv_cache.ggml_type())
             .with_type_v(self.kv_cache.ggml_type())
-            .with_flash_attention_policy(self.flash_attention.llama_type());
+            .with_flash_attention_policy(self.flash_attention_policy()?.llama_type());
         Ok(LlamaCppModel {
             inner: Arc::new(Shared {
                 cache: Mutex::new(None),

@@ -111,8 +111,9 @@ fn seeded_sampling_is_reproducible() {
 }
 
 /// The KV cache type and flash-attention policy reach llama.cpp: the defaults are llama.cpp's (F16 cache,
-/// flash attention decided by llama.cpp, which turns it on for the CPU); with flash attention the cache
-/// type makes no difference, without it each type computes other numbers for the same model.
+/// flash attention decided by llama.cpp, which turns it on for the CPU); without flash attention each cache
+/// type computes other numbers for the same model. An F32 cache never runs with flash attention (which
+/// would cast it to F16): enabled is refused, Auto turns it off.
 #[test]
 fn kv_cache_type_and_flash_attention_are_llama_cpps_settings() {
     let path = require_fixture!(SMOLLM2);
@@ -143,13 +144,13 @@ fn kv_cache_type_and_flash_attention_are_llama_cpps_settings() {
         with(KvCache::F16, FlashAttention::Enabled),
         "Auto turns flash attention on for the CPU"
     );
-    assert_eq!(
-        default,
-        with(KvCache::F32, FlashAttention::Enabled),
-        "flash attention casts an F32 cache to F16 (llama-graph.cpp)"
-    );
     let f16_off = with(KvCache::F16, FlashAttention::Disabled);
     let f32_off = with(KvCache::F32, FlashAttention::Disabled);
+    assert_eq!(
+        f32_off,
+        with(KvCache::F32, FlashAttention::Auto),
+        "Auto turns flash attention off for an F32 cache"
+    );
     assert_ne!(
         f16_off, f32_off,
         "without flash attention the cache type counts"
@@ -169,6 +170,36 @@ fn kv_cache_type_and_flash_attention_are_llama_cpps_settings() {
             .fold(0.0f32, f32::max);
         eprintln!("{name}: largest logit difference from the default {diff}");
         assert!(diff < 2.0, "{name}: logits differ by {diff}");
+    }
+}
+
+/// An F32 cache with flash attention enabled is refused before any file is read (no fixture needed); the
+/// same cache with flash attention off, or Auto, passes the settings check and fails only on the file.
+#[test]
+fn an_f32_cache_with_flash_attention_enabled_is_a_config_error() {
+    let missing = std::env::temp_dir().join("ambres-no-such-model.gguf");
+    let build = |kv, fa| {
+        LlamaCppBuilder::new(&missing)
+            .with_kv_cache(kv)
+            .with_flash_attention(fa)
+            .build()
+            .unwrap_err()
+    };
+    let err = build(KvCache::F32, FlashAttention::Enabled);
+    assert!(
+        matches!(&err, Error::Config { reason, .. } if reason.contains("F32") && reason.contains("flash")),
+        "{err}"
+    );
+    for (kv, fa) in [
+        (KvCache::F32, FlashAttention::Auto),
+        (KvCache::F32, FlashAttention::Disabled),
+        (KvCache::F16, FlashAttention::Enabled),
+    ] {
+        let err = build(kv, fa);
+        assert!(
+            matches!(err, Error::ModelFile { .. }),
+            "{kv:?} with {fa:?} passes the settings check: {err}"
+        );
     }
 }
 
