@@ -157,7 +157,7 @@ impl<'a> Compiler<'a> {
             resource: root,
             chain: Rc::new(Vec::new()),
             level_start: 0,
-            negated: false,
+            negated: None,
         };
         match self.compile_conj(&[sref])? {
             Some(re) => self.sized(re),
@@ -317,8 +317,8 @@ impl<'a> Compiler<'a> {
     /// Values of type `t` other than the excluded ones of that type (complements of `enum`/`const`): exact
     /// for `null`, booleans and numbers (the ranges between the excluded numbers, as exclusive bounds:
     /// the narrowings of bounded numbers apply), strings with no other string keyword (strings without
-    /// escapes, a narrowing, so that they provably differ from the excluded ones); refused with `not` for
-    /// arrays, objects and constrained strings.
+    /// escapes, a narrowing, so that they provably differ from the excluded ones); refused with the `not`
+    /// or `if` that excluded them for arrays, objects and constrained strings.
     #[inline(never)]
     fn compile_excluding(
         &mut self,
@@ -384,7 +384,7 @@ impl<'a> Compiler<'a> {
                 }
                 Ok(alts.finish())
             }
-            _ => Err(unsupported("not", &norm.excluded_at)),
+            _ => Err(unsupported(norm.excluded_by, &norm.excluded_at)),
         }
     }
 

@@ -98,9 +98,10 @@ pub(super) struct SRef<'a> {
     /// Where in `chain` the current structural level starts: a target found again after this index is a
     /// cycle that produces no JSON, before it a recursion.
     pub level_start: usize,
-    /// The values this subschema rejects (its complement, see [`Compiler::complement`]), not those it
-    /// accepts: a property value an `if`'s complement requires to fail the property's schema.
-    pub negated: bool,
+    /// `Some(keyword)`: the values this subschema rejects (its complement, see [`Compiler::complement`]),
+    /// not those it accepts, for the `not` or `if` (`keyword`, named in refusals) that complemented it: a
+    /// property value a complement requires to fail the property's schema.
+    pub negated: Option<&'static str>,
 }
 
 impl<'a> SRef<'a> {
@@ -112,7 +113,7 @@ impl<'a> SRef<'a> {
             resource: Rc::clone(&self.resource),
             chain: Rc::clone(&self.chain),
             level_start: self.level_start,
-            negated: false,
+            negated: None,
         }
     }
 
@@ -124,14 +125,18 @@ impl<'a> SRef<'a> {
             resource: Rc::clone(&self.resource),
             chain: Rc::clone(&self.chain),
             level_start: self.chain.len(),
-            negated: false,
+            negated: None,
         }
     }
 
-    /// The complement of this subschema (the values it rejects).
-    pub fn negate(&self) -> SRef<'a> {
+    /// The complement of this subschema (the values it rejects), as `keyword` (`not` or `if`) asks for it;
+    /// of a negated one, the subschema itself.
+    pub fn negate(&self, keyword: &'static str) -> SRef<'a> {
         SRef {
-            negated: !self.negated,
+            negated: match self.negated {
+                Some(_) => None,
+                None => Some(keyword),
+            },
             ..self.clone()
         }
     }
@@ -192,8 +197,9 @@ pub(super) struct Norm<'a> {
     pub values: Option<Vec<&'a Value>>,
     /// From the complement of `enum`/`const` (`not`, `if`): values not allowed.
     pub excluded: Vec<&'a Value>,
-    /// The pointer of the schema whose `not` or `if` excluded them (for refusals).
+    /// The pointer of the schema whose `not` or `if` excluded them, and that keyword (for refusals).
     pub excluded_at: String,
+    pub excluded_by: &'static str,
     pub min_length: u64,
     pub max_length: Option<u64>,
     /// `(pattern, pointer of its schema)`.
@@ -244,6 +250,7 @@ impl<'a> Norm<'a> {
             values: None,
             excluded: Vec::new(),
             excluded_at: String::new(),
+            excluded_by: "not",
             min_length: 0,
             max_length: None,
             patterns: Vec::new(),
@@ -462,10 +469,10 @@ impl<'a> Norm<'a> {
         multiple_of.extend(other.multiple_of);
         let mut any_of = self.any_of;
         any_of.extend(other.any_of);
-        let excluded_at = if self.excluded.is_empty() {
-            other.excluded_at
+        let (excluded_at, excluded_by) = if self.excluded.is_empty() {
+            (other.excluded_at, other.excluded_by)
         } else {
-            self.excluded_at
+            (self.excluded_at, self.excluded_by)
         };
         let mut excluded = self.excluded;
         excluded.extend(other.excluded);
@@ -474,6 +481,7 @@ impl<'a> Norm<'a> {
             values,
             excluded,
             excluded_at,
+            excluded_by,
             min_length: self.min_length.max(other.min_length),
             max_length: min_option(self.max_length, other.max_length),
             patterns,
@@ -614,7 +622,7 @@ impl<'a> Compiler<'a> {
         let inner = s.same_level(value, at);
         let norm = self.normalize(&inner)?;
         let branches = self
-            .complement(&inner, norm)?
+            .complement(&inner, norm, "not")?
             .ok_or_else(|| unsupported("not", &s.pointer))?;
         applied.push(disjunction(branches));
         Ok(())
@@ -659,7 +667,7 @@ impl<'a> Compiler<'a> {
                     None => None,
                 };
                 let fails = self
-                    .complement(&condition, holds.clone())?
+                    .complement(&condition, holds.clone(), "if")?
                     .ok_or_else(refuse)?;
                 // With `if` kept in the `then` branch, branches over one discriminator contradict each
                 // other and are pruned when compiled (`then` alone would multiply them).
@@ -689,6 +697,7 @@ impl<'a> Compiler<'a> {
         &mut self,
         s: &SRef<'a>,
         n: Norm<'a>,
+        keyword: &'static str,
     ) -> Result<Option<Vec<Norm<'a>>>> {
         self.tick()?;
         if n.pruned
@@ -728,6 +737,7 @@ impl<'a> Compiler<'a> {
             out.push(Norm {
                 excluded: values.clone(),
                 excluded_at: s.pointer.clone(),
+                excluded_by: keyword,
                 ..Norm::any()
             });
         }
@@ -770,7 +780,7 @@ impl<'a> Compiler<'a> {
                 out.push(Norm {
                     types: TypeSet::OBJECT,
                     required: vec![name],
-                    props: vec![(name, vec![sub.negate()])],
+                    props: vec![(name, vec![sub.negate(keyword)])],
                     ..Norm::any()
                 });
             }
@@ -794,7 +804,7 @@ impl<'a> Compiler<'a> {
                     Branch::Schema(r) => (self.normalize(r)?, r),
                     Branch::Norm(norm) => (Norm::clone(norm), s),
                 };
-                let Some(fails) = self.complement(at, norm)? else {
+                let Some(fails) = self.complement(at, norm, keyword)? else {
                     return Ok(None);
                 };
                 if fails.is_empty() {
@@ -821,21 +831,24 @@ impl<'a> Compiler<'a> {
 
     /// Normalises one schema: its keywords, `$ref` and `allOf` merged; `anyOf`/`oneOf` kept as groups.
     pub(super) fn normalize(&mut self, s: &SRef<'a>) -> Result<Norm<'a>> {
-        if s.negated {
-            return self.normalize_negated(s);
+        if let Some(keyword) = s.negated {
+            return self.normalize_negated(s, keyword);
         }
         self.nested(|this| this.normalize_here(s))
     }
 
-    /// The complement of the negated `s` (refused with `not` at its schema where not decidable). Out of
-    /// line: see [`Compiler::push_negation`].
+    /// The complement of the negated `s` (refused with `keyword`, the `not` or `if` that negated it, at its
+    /// schema where not decidable). Out of line: see [`Compiler::push_negation`].
     #[inline(never)]
-    fn normalize_negated(&mut self, s: &SRef<'a>) -> Result<Norm<'a>> {
-        let positive = s.negate();
+    fn normalize_negated(&mut self, s: &SRef<'a>, keyword: &'static str) -> Result<Norm<'a>> {
+        let positive = SRef {
+            negated: None,
+            ..s.clone()
+        };
         let norm = self.normalize(&positive)?;
         let fails = self
-            .complement(&positive, norm)?
-            .ok_or_else(|| unsupported("not", &positive.pointer))?;
+            .complement(&positive, norm, keyword)?
+            .ok_or_else(|| unsupported(keyword, &positive.pointer))?;
         Ok(disjunction(fails))
     }
 
@@ -1022,7 +1035,7 @@ impl<'a> Compiler<'a> {
                         resource: target.resource,
                         chain: Rc::new(chain),
                         level_start: s.level_start,
-                        negated: false,
+                        negated: None,
                     };
                     self.push_normalized(&sub, &mut applied)?;
                 }

@@ -1175,6 +1175,23 @@ fn decidable_not_is_exact_against_the_oracle() {
         "not",
         "/not",
     );
+    // The same refusals where the complement is an `if`'s (the values that fail it) name `if`.
+    unsupported_at(
+        json!({"if": {"properties": {"a": {"pattern": "x"}}}, "then": {"required": ["a"]}}),
+        "if",
+        "/if/properties/a",
+    );
+    unsupported_at(
+        json!({"type": "string", "minLength": 1, "if": {"const": "s"}, "then": {"maxLength": 3}}),
+        "if",
+        "/if",
+    );
+    // A `not` inside an `if` is still the `not`'s own refusal.
+    unsupported_at(
+        json!({"if": {"not": {"pattern": "a"}}, "then": {"minLength": 1}}),
+        "not",
+        "/if",
+    );
 }
 
 #[test]
