@@ -766,43 +766,29 @@ struct Span {
     open: u32,
     /// Just past its closing `)` or `]`; 0 when none was found.
     close: u32,
-    /// [`SpanHasher`]'s hash of `text[open..close]`.
+    /// The hash of `text[open..close]` (see [`spans`]).
     hash: u64,
 }
 
 /// Groups and classes shorter than this are parsed again (a lookup costs about as much).
 const MIN_SPAN: u32 = 8;
 
-/// A polynomial hash of text slices from one pass over the text: with `S(i)` the sum of `byte_j × B^j`
-/// for `j < i` (wrapping), the hash of `i..k` is `(S(k) − S(i)) × B^−i`, which is the same for equal texts
-/// anywhere. `B` is odd, so it has an inverse modulo 2^64.
-struct SpanHasher {
-    sum: u64,
-    power: u64,
-    inverse_power: u64,
-}
+/// A polynomial hash of text slices from one pass over the text (one multiplication a byte): with
+/// `H(i)` the Horner sum of the bytes before `i` (`H(i + 1) = H(i) × B + byte_i`, wrapping), the hash of
+/// `i..k` is `H(k) − H(i) × B^(k − i)`, the same for equal texts anywhere.
+const SPAN_BASE: u64 = 0x9E37_79B9_7F4A_7C15;
 
-impl SpanHasher {
-    const BASE: u64 = 0x9E37_79B9_7F4A_7C15;
-
-    /// `BASE`'s inverse modulo 2^64 (Newton's iteration doubles the correct low bits each step).
-    const INVERSE: u64 = {
-        let mut inverse = Self::BASE;
-        let mut step = 0;
-        while step < 6 {
-            inverse = inverse.wrapping_mul(2u64.wrapping_sub(Self::BASE.wrapping_mul(inverse)));
-            step += 1;
+/// `SPAN_BASE` to the power `n` (wrapping).
+fn span_power(mut n: u32) -> u64 {
+    let (mut power, mut base) = (1u64, SPAN_BASE);
+    while n > 0 {
+        if n & 1 == 1 {
+            power = power.wrapping_mul(base);
         }
-        inverse
-    };
-
-    fn add(&mut self, byte: u8) {
-        self.sum = self
-            .sum
-            .wrapping_add(u64::from(byte).wrapping_mul(self.power));
-        self.power = self.power.wrapping_mul(Self::BASE);
-        self.inverse_power = self.inverse_power.wrapping_mul(Self::INVERSE);
+        base = base.wrapping_mul(base);
+        n >>= 1;
     }
+    power
 }
 
 /// Every group and class of `text` with the hash of its text: one pass that follows escapes and class
@@ -820,26 +806,20 @@ fn spans(text: &str) -> Vec<Span> {
         ClassEscape,
     }
     let mut spans = Vec::new();
-    // Open groups: (index in `spans`, sum and inverse power at the open).
-    let mut groups: Vec<(usize, u64, u64)> = Vec::new();
-    let mut class: (usize, u64, u64) = (0, 0, 0);
-    let mut hasher = SpanHasher {
-        sum: 0,
-        power: 1,
-        inverse_power: 1,
-    };
+    // Open groups: (index in `spans`, the Horner sum at the open).
+    let mut groups: Vec<(usize, u64)> = Vec::new();
+    let mut class: (usize, u64) = (0, 0);
+    let mut sum = 0u64;
     let mut mode = Mode::Plain;
-    let close = |spans: &mut Vec<Span>,
-                 (at, sum, inverse): (usize, u64, u64),
-                 hasher: &SpanHasher,
-                 end: usize| {
+    let close = |spans: &mut Vec<Span>, (at, before): (usize, u64), sum: u64, end: usize| {
         let span: &mut Span = &mut spans[at];
         span.close = end as u32;
-        span.hash = hasher.sum.wrapping_sub(sum).wrapping_mul(inverse);
+        let len = span.close - span.open;
+        span.hash = sum.wrapping_sub(before.wrapping_mul(span_power(len)));
     };
     for (i, &byte) in text.as_bytes().iter().enumerate() {
-        let open = (spans.len(), hasher.sum, hasher.inverse_power);
-        hasher.add(byte);
+        let open = (spans.len(), sum);
+        sum = sum.wrapping_mul(SPAN_BASE).wrapping_add(u64::from(byte));
         mode = match (mode, byte) {
             (Mode::Plain, b'\\') => Mode::Escape,
             (Mode::Plain, b'(') => {
@@ -853,7 +833,7 @@ fn spans(text: &str) -> Vec<Span> {
             }
             (Mode::Plain, b')') => {
                 if let Some(group) = groups.pop() {
-                    close(&mut spans, group, &hasher, i + 1);
+                    close(&mut spans, group, sum, i + 1);
                 }
                 Mode::Plain
             }
@@ -868,13 +848,9 @@ fn spans(text: &str) -> Vec<Span> {
             }
             (Mode::Plain | Mode::Escape, _) => Mode::Plain,
             (Mode::ClassStart, b'^') => Mode::ClassNegated,
-            (Mode::ClassStart | Mode::ClassNegated | Mode::Class | Mode::ClassEscape, b'\\')
-                if mode != Mode::ClassEscape =>
-            {
-                Mode::ClassEscape
-            }
+            (Mode::ClassStart | Mode::ClassNegated | Mode::Class, b'\\') => Mode::ClassEscape,
             (Mode::Class, b']') => {
-                close(&mut spans, class, &hasher, i + 1);
+                close(&mut spans, class, sum, i + 1);
                 Mode::Plain
             }
             (_, _) => Mode::Class,

@@ -403,7 +403,11 @@ impl<'a> Compiler<'a> {
         let mut done: HashSet<String> = HashSet::new();
         self.tick()?;
         for &value in values {
-            if !done.insert(literal::canonical_key(value))
+            let scalar = !matches!(value, Value::Array(_) | Value::Object(_));
+            // A scalar's canonical key is its compact text, and repeated texts are dropped by
+            // `alternation_of`: only arrays and objects need the set (a large `enum` of strings skips it).
+            let key = literal::canonical_key(value);
+            if (!scalar && !done.insert(key.clone()))
                 || norm.excluded.iter().any(|x| json_eq(x, value))
             {
                 continue;
@@ -443,18 +447,20 @@ impl<'a> Compiler<'a> {
                         checkers.len() - 1
                     }
                 };
-                let passes = checkers[position]
-                    .1
-                    .as_ref()
-                    .is_some_and(|re| re.is_match(&literal::compact(value)));
+                let passes = checkers[position].1.as_ref().is_some_and(|re| {
+                    if scalar {
+                        re.is_match(&key)
+                    } else {
+                        re.is_match(&literal::compact(value))
+                    }
+                });
                 if !passes {
                     continue;
                 }
             }
-            let scalar = !matches!(value, Value::Array(_) | Value::Object(_));
             if scalar || self.ws.is_empty() {
                 // As long as the schema's own text: the factored regex is checked against the limit.
-                texts.push(literal::compact(value));
+                texts.push(if scalar { key } else { literal::compact(value) });
             } else {
                 alts.push(literal::regex(value, &self.ws))?;
             }
