@@ -411,6 +411,35 @@ impl Weights {
         })
     }
 
+    /// Checks that every `(name, shape)` of `expected` (what the config implies) is stored with that shape:
+    /// candle's loaders would otherwise fail deep inside, or panic. An [`Error::ModelFile`] names the first
+    /// missing tensor or wrong shape.
+    pub(crate) fn check_shapes(
+        &self,
+        expected: impl IntoIterator<Item = (String, Vec<usize>)>,
+    ) -> Result<(), Error> {
+        for (name, shape) in expected {
+            match self.shapes.get(&name) {
+                None => {
+                    return Err(Error::model_file(
+                        self.origin(),
+                        format!("missing tensor `{name}` (config.json implies it)"),
+                    ));
+                }
+                Some(have) if *have != shape => {
+                    return Err(Error::model_file(
+                        self.origin(),
+                        format!(
+                            "tensor `{name}` has shape {have:?}, but config.json implies {shape:?}"
+                        ),
+                    ));
+                }
+                Some(_) => {}
+            }
+        }
+        Ok(())
+    }
+
     /// The file named in errors about the weights (the first one).
     pub(crate) fn origin(&self) -> &Path {
         &self.files[0]
@@ -491,6 +520,33 @@ mod tests {
         let err = weight_files(dir.path()).unwrap_err();
         assert!(matches!(err, Error::ModelFile { .. }), "{err:?}");
         assert!(err.to_string().contains("lists no shards"), "{err}");
+    }
+
+    #[test]
+    fn weights_name_a_missing_tensor_and_a_wrong_shape() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = candle_core::Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap();
+        candle_core::safetensors::save(
+            &HashMap::from([("a".to_owned(), a)]),
+            dir.path().join("model.safetensors"),
+        )
+        .unwrap();
+        let weights = Weights::map(dir.path()).unwrap();
+        assert!(weights.check_shapes([("a".to_owned(), vec![2, 3])]).is_ok());
+        for (expected, needle) in [
+            (
+                ("a".to_owned(), vec![3, 2]),
+                "tensor `a` has shape [2, 3], but config.json implies [3, 2]",
+            ),
+            (
+                ("b".to_owned(), vec![1]),
+                "missing tensor `b` (config.json implies it)",
+            ),
+        ] {
+            let err = weights.check_shapes([expected]).unwrap_err();
+            assert!(matches!(err, Error::ModelFile { .. }), "{err:?}");
+            assert!(err.to_string().contains(needle), "{err}");
+        }
     }
 
     fn file(dir: &Path, name: &str, json: &str) {

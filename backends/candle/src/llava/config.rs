@@ -1,7 +1,6 @@
 //! What a llava-hf folder's `config.json` (and `generation_config.json`) say, with Hugging Face's defaults,
 //! and the tensors that settings imply.
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use ambres_core::Error;
@@ -10,7 +9,7 @@ use candle_transformers::models::clip::vision_model::ClipVisionConfig;
 use candle_transformers::models::llama;
 use serde_json::Value;
 
-use crate::folder::{FolderJson, eos_ids};
+use crate::folder::{FolderJson, Weights, eos_ids};
 
 /// Where the checkpoint stores the three parts (the llava-hf naming of `transformers` before 4.52, or the
 /// later one with everything under `model.`).
@@ -315,38 +314,22 @@ impl LlavaConfig {
         out
     }
 
-    /// Checks that every tensor the settings imply is stored with its shape (candle's loaders would
-    /// otherwise fail deep inside, or panic), and finds the naming the checkpoint uses.
-    pub(crate) fn check_tensors(
-        &self,
-        stored: &HashMap<String, Vec<usize>>,
-        origin: &Path,
-    ) -> Result<Naming, Error> {
-        let naming = if stored.contains_key("model.language_model.embed_tokens.weight") {
+    /// Checks that every tensor the settings imply is stored with its shape ([`Weights::check_shapes`]), in
+    /// the naming the checkpoint uses, and returns that naming.
+    pub(crate) fn check_tensors(&self, weights: &Weights) -> Result<Naming, Error> {
+        let naming = if weights
+            .shapes
+            .contains_key("model.language_model.embed_tokens.weight")
+        {
             Naming::Nested
         } else {
             Naming::Classic
         };
-        for (name, shape) in self.expected_tensors() {
-            let name = naming.stored(&name);
-            match stored.get(&name) {
-                None => {
-                    return Err(Error::model_file(
-                        origin,
-                        format!("missing tensor `{name}` (config.json implies it)"),
-                    ));
-                }
-                Some(have) if *have != shape => {
-                    return Err(Error::model_file(
-                        origin,
-                        format!(
-                            "tensor `{name}` has shape {have:?}, but config.json implies {shape:?}"
-                        ),
-                    ));
-                }
-                Some(_) => {}
-            }
-        }
+        weights.check_shapes(
+            self.expected_tensors()
+                .into_iter()
+                .map(|(name, shape)| (naming.stored(&name), shape)),
+        )?;
         Ok(naming)
     }
 }

@@ -77,7 +77,7 @@ impl LlavaBuilder {
         let marker = text.token_text(config.image_token, "image token")?;
 
         let weights = Weights::map(dir)?;
-        let naming = config.check_tensors(&weights.shapes, weights.origin())?;
+        let naming = config.check_tensors(&weights)?;
         let (vb, origin) = weights.into_var_builder(&settings.device);
         let vb = match naming {
             Naming::Classic => vb,

@@ -1,7 +1,6 @@
 //! What a Qwen3-VL folder's `config.json` says (with Hugging Face's `Qwen3VLConfig` defaults), and the
 //! tensors those settings imply.
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use ambres_core::Error;
@@ -366,34 +365,5 @@ impl QwenVlConfig {
             add("lm_head.weight".to_owned(), vec![t.vocab, t.hidden]);
         }
         out
-    }
-
-    /// Checks that every tensor the settings imply is stored with its shape (candle's loaders would
-    /// otherwise fail deep inside).
-    pub(crate) fn check_tensors(
-        &self,
-        stored: &HashMap<String, Vec<usize>>,
-        origin: &Path,
-    ) -> Result<(), Error> {
-        for (name, shape) in self.expected_tensors() {
-            match stored.get(&name) {
-                None => {
-                    return Err(Error::model_file(
-                        origin,
-                        format!("missing tensor `{name}` (config.json implies it)"),
-                    ));
-                }
-                Some(have) if *have != shape => {
-                    return Err(Error::model_file(
-                        origin,
-                        format!(
-                            "tensor `{name}` has shape {have:?}, but config.json implies {shape:?}"
-                        ),
-                    ));
-                }
-                Some(_) => {}
-            }
-        }
-        Ok(())
     }
 }

@@ -121,7 +121,7 @@ impl QwenVlBuilder {
         );
 
         let weights = Weights::map(dir)?;
-        config.check_tensors(&weights.shapes, weights.origin())?;
+        weights.check_shapes(config.expected_tensors())?;
         let (vb, origin) = weights.into_var_builder(&settings.device);
         let text_model = TextModel::load(&config.text, vb.clone()).map_err(load_error(&origin))?;
         let vision = VisionTower::load(&config.vision, vb.pp("model.visual"))
