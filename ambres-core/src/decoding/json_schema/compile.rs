@@ -1,6 +1,6 @@
 //! The compiler: normalised schemas to regexes, type by type.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::rc::Rc;
 
 use regex_automata::meta::Regex;
@@ -34,7 +34,16 @@ pub(super) struct Compiler<'a> {
     /// Nested normalisations and compilations in progress (bounds the native stack).
     nesting: usize,
     any_values: Vec<Option<String>>,
+    /// Numeric ranges compiled so far: (fractions allowed, lower bounds, upper bounds) → their regex. A
+    /// `$ref`'d number schema used in many places is compiled once.
+    numbers: HashMap<NumberKey, Option<String>>,
+    /// `patternProperties` patterns translated so far → the regex of the quoted keys and its checker
+    /// (`None`: no string matches the pattern).
+    pub key_patterns: HashMap<String, Option<(String, Regex)>>,
 }
+
+/// A numeric range by its bounds' values: (fractions allowed, (lower, exclusive)…, (upper, exclusive)…).
+type NumberKey = (bool, Vec<(String, bool)>, Vec<(String, bool)>);
 
 /// An alternation being built, deduplicated, with the size limit checked as it grows.
 pub(super) struct Alternation {
@@ -102,6 +111,8 @@ impl<'a> Compiler<'a> {
             nodes: 0,
             nesting: 0,
             any_values: Vec::new(),
+            numbers: HashMap::new(),
+            key_patterns: HashMap::new(),
         })
     }
 
@@ -304,10 +315,7 @@ impl<'a> Compiler<'a> {
                 &norm.upper,
                 types.intersects(TypeSet::FRACTION),
             )?,
-            TypeSet::NUMBER if types.intersects(TypeSet::FRACTION) => {
-                numbers::number(&norm.lower, &norm.upper)?
-            }
-            TypeSet::NUMBER => numbers::integer(&norm.lower, &norm.upper)?,
+            TypeSet::NUMBER => self.number(norm, types.intersects(TypeSet::FRACTION))?,
             TypeSet::STRING => self.compile_string(norm)?,
             TypeSet::ARRAY => self.compile_array(norm)?,
             _ => self.compile_object(norm)?,
@@ -386,6 +394,28 @@ impl<'a> Compiler<'a> {
             }
             _ => Err(unsupported(norm.excluded_by, &norm.excluded_at)),
         }
+    }
+
+    /// The regex of the numbers (integers only without `fractions`) within `norm`'s bounds, compiled once
+    /// per distinct set of bound values (errors, which name a bound's pointer, are not kept).
+    fn number(&mut self, norm: &Norm<'a>, fractions: bool) -> Result<Option<String>> {
+        let values = |bounds: &[Bound]| -> Vec<(String, bool)> {
+            bounds
+                .iter()
+                .map(|b| (b.value.to_string(), b.exclusive))
+                .collect()
+        };
+        let key = (fractions, values(&norm.lower), values(&norm.upper));
+        if let Some(known) = self.numbers.get(&key) {
+            return Ok(known.clone());
+        }
+        let regex = if fractions {
+            numbers::number(&norm.lower, &norm.upper)?
+        } else {
+            numbers::integer(&norm.lower, &norm.upper)?
+        };
+        self.numbers.insert(key, regex.clone());
+        Ok(regex)
     }
 
     /// `enum`/`const`: the listed values that pass the other keywords.

@@ -342,24 +342,37 @@ impl<'a> Compiler<'a> {
             return Ok(keys);
         };
         for (source, schema) in &props.list {
-            let translated = pattern::translate(source, &props.at).map_err(|e| match e {
-                crate::Error::UnsupportedSchemaKeyword { .. } => {
-                    unsupported("patternProperties", &schema.pointer)
+            // Translated and checked once per pattern text (errors, which name a pointer, are not kept).
+            let known = match self.key_patterns.get(*source) {
+                Some(known) => known.clone(),
+                None => {
+                    let translated =
+                        pattern::translate(source, &props.at).map_err(|e| match e {
+                            crate::Error::UnsupportedSchemaKeyword { .. } => {
+                                unsupported("patternProperties", &schema.pointer)
+                            }
+                            other => other,
+                        })?;
+                    let known = match translated.content {
+                        Some(content) => {
+                            let key = format!("\"{content}\"");
+                            let checker = regex_automata::meta::Regex::new(&format!("^(?:{key})$"))
+                                .map_err(|e| crate::Error::InvalidRegex {
+                                    reason: e.to_string(),
+                                })?;
+                            Some((key, checker))
+                        }
+                        None => None,
+                    };
+                    self.key_patterns.insert(source.to_string(), known.clone());
+                    known
                 }
-                other => other,
-            })?;
+            };
             // A pattern no string matches has no keys, so its schema binds nothing.
-            let Some(content) = translated.content else {
+            let Some((key, checker)) = known else {
                 continue;
             };
             keys.schemas.push(schema.clone());
-            let key = format!("\"{content}\"");
-            let checker =
-                regex_automata::meta::Regex::new(&format!("^(?:{key})$")).map_err(|e| {
-                    crate::Error::InvalidRegex {
-                        reason: e.to_string(),
-                    }
-                })?;
             keys.regexes.push((key, checker));
         }
         Ok(keys)
