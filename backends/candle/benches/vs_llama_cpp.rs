@@ -16,6 +16,11 @@
 //!   at a time (batch size 1): the noise floor of that backend's kernels.
 //!
 //!   `--tasks N` runs the first N tasks only.
+//! - `--ops`: candle's float operations as the llama module uses them (rotary tables and `rope_i`, the
+//!   attention product, `softmax_last_dim`, `silu` times the up projection) against ggml's (`ggml_rope_ext`,
+//!   `ggml_mul_mat`, `ggml_soft_max_ext`, `ggml_swiglu_split`, run by the llama.cpp build linked in) on the
+//!   same seeded inputs at SmolLM2's shapes: how many output values differ and by how much. Any difference
+//!   before a quantized product can flip its 8-bit rounding, so these are where the two backends part.
 //! - `--dump DIR`: the first N tasks' turn-1 prompt texts (each backend's rendering), candle's prompt tokens
 //!   and both backends' first-step logits, for `scripts/reference_forward.py` (a float64 numpy forward pass
 //!   of the same GGUF) to compare against.
@@ -29,8 +34,12 @@
 //! the reference script), so on quantized files the two can agree only as far as two float32
 //! implementations of ggml's arithmetic can; on the F32 copy nothing is rounded to 8 bits.
 //!
-//! Threads: both backends use the same number, printed first: `--threads N`, else the number of cores
-//! candle counts (`RAYON_NUM_THREADS` when set, otherwise the physical cores). candle reads it from
+//! Threads: both backends use the same number, printed first: `--threads N`, else 1 for `--parity`,
+//! `--parity-self` and `--dump`, else the number of cores candle counts (`RAYON_NUM_THREADS` when set,
+//! otherwise the physical cores). Why 1 for parity: both backends' thread pools spin at a barrier after
+//! every operation, and on a shared machine a descheduled worker stalls the other: at load 8 on 2 cores, 2
+//! parity tasks took 209 s with 2 threads and 18 s with 1 (results are the same; each output value is
+//! computed by one thread either way). candle reads it from
 //! `CANDLE_NUM_THREADS`/`RAYON_NUM_THREADS` when its thread pools start, so the bench sets both before
 //! loading anything; llama.cpp gets it through `LlamaCppBuilder::with_threads`.
 //!
@@ -148,6 +157,10 @@ fn parse_args() -> Args {
                 }
             }
             "--f32-copy" => args.f32_copy = true,
+            "--ops" => {
+                ops::compare();
+                std::process::exit(0);
+            }
             "--candle-batch" => {
                 args.candle_batch = Some(value().parse().expect("--candle-batch N"))
             }
@@ -194,6 +207,9 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     let mut args = parse_args();
+    if args.threads.is_none() && (args.parity.is_some() || args.dump.is_some()) {
+        args.threads = Some(1);
+    }
     // Kept until the end of main: the F32 copy lives in it.
     let scratch = tempfile::tempdir().unwrap();
     if args.f32_copy {
@@ -467,4 +483,247 @@ fn throughput(
         lg / lf
     );
     let _ = (cv.name(), lv.name());
+}
+
+/// `--ops`: candle's float operations against ggml's on the same inputs.
+mod ops {
+    use candle_core::{DType, Device, Tensor};
+    use llama_cpp_sys_2 as sys;
+
+    /// Seeded values in about [-scale, scale].
+    fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+        (0..n)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
+                ((state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
+            })
+            .collect()
+    }
+
+    /// A ggml context with room for a few tensors of `floats` values.
+    struct Ggml(*mut sys::ggml_context);
+
+    impl Ggml {
+        fn new(floats: usize) -> Self {
+            // SAFETY: a private context; freed on drop.
+            unsafe {
+                sys::ggml_cpu_init();
+                let ctx = sys::ggml_init(sys::ggml_init_params {
+                    mem_size: 16 * floats + (8 << 20),
+                    mem_buffer: std::ptr::null_mut(),
+                    no_alloc: false,
+                });
+                assert!(!ctx.is_null());
+                Ggml(ctx)
+            }
+        }
+
+        /// An F32 tensor of shape `ne` (ggml's order: fastest first) holding `data`.
+        fn tensor(&self, ne: &[i64], data: &[f32]) -> *mut sys::ggml_tensor {
+            assert_eq!(ne.iter().product::<i64>() as usize, data.len());
+            // SAFETY: the tensor holds `data.len()` floats.
+            unsafe {
+                let t = match ne {
+                    [a] => sys::ggml_new_tensor_1d(self.0, sys::GGML_TYPE_F32, *a),
+                    [a, b] => sys::ggml_new_tensor_2d(self.0, sys::GGML_TYPE_F32, *a, *b),
+                    [a, b, c] => sys::ggml_new_tensor_3d(self.0, sys::GGML_TYPE_F32, *a, *b, *c),
+                    _ => panic!("1 to 3 dimensions"),
+                };
+                std::ptr::copy_nonoverlapping(data.as_ptr(), sys::ggml_get_data_f32(t), data.len());
+                t
+            }
+        }
+
+        /// Runs the graph of `out` on one thread and returns its `n` values.
+        fn compute(&self, out: *mut sys::ggml_tensor, n: usize) -> Vec<f32> {
+            // SAFETY: `out` belongs to this context and holds `n` floats.
+            unsafe {
+                let graph = sys::ggml_new_graph(self.0);
+                sys::ggml_build_forward_expand(graph, out);
+                sys::ggml_graph_compute_with_ctx(self.0, graph, 1);
+                std::slice::from_raw_parts(sys::ggml_get_data_f32(out), n).to_vec()
+            }
+        }
+    }
+
+    impl Drop for Ggml {
+        fn drop(&mut self) {
+            // SAFETY: created by `ggml_init`, freed once.
+            unsafe { sys::ggml_free(self.0) }
+        }
+    }
+
+    fn report(name: &str, candle: &[f32], ggml: &[f32]) {
+        assert_eq!(candle.len(), ggml.len(), "{name}");
+        let differing = candle
+            .iter()
+            .zip(ggml)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        let ulps = candle
+            .iter()
+            .zip(ggml)
+            .map(|(a, b)| (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs())
+            .max()
+            .unwrap_or(0);
+        let largest = candle
+            .iter()
+            .zip(ggml)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        println!(
+            "{name:44} {differing:6} of {:6} values differ (largest {largest:.2e}, {ulps} ulp)",
+            candle.len()
+        );
+    }
+
+    pub(super) fn compare() {
+        let device = Device::Cpu;
+        let (heads, head_dim, tokens, base) = (9usize, 64usize, 40usize, 100_000f32);
+        println!("candle's float operations against ggml's, SmolLM2's shapes ({tokens} positions)");
+        // Rotary positions, interleaved pairs (llama): candle-transformers' tables (the llama module's)
+        // and `rope_i` against ggml's `rope_ext` in its normal mode.
+        let x = values(heads * tokens * head_dim, 1, 3.0);
+        let theta: Vec<f32> = (0..head_dim)
+            .step_by(2)
+            .map(|i| 1f32 / base.powf(i as f32 / head_dim as f32))
+            .collect();
+        let angles = Tensor::arange(0, tokens as u32, &device)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap()
+            .reshape((tokens, 1))
+            .unwrap()
+            .matmul(
+                &Tensor::new(theta.as_slice(), &device)
+                    .unwrap()
+                    .reshape((1, head_dim / 2))
+                    .unwrap(),
+            )
+            .unwrap();
+        let (cos, sin) = (angles.cos().unwrap(), angles.sin().unwrap());
+        // candle: (batch, heads, tokens, head_dim); ggml: ne = (head_dim, heads, tokens).
+        let xt = Tensor::from_vec(x.clone(), (1, tokens, heads, head_dim), &device)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .contiguous()
+            .unwrap();
+        let rotated = candle_nn::rotary_emb::rope_i(&xt, &cos, &sin)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let g = Ggml::new(x.len() * 4);
+        let a = g.tensor(&[head_dim as i64, heads as i64, tokens as i64], &x);
+        // SAFETY: an I32 tensor of `tokens` positions in this context.
+        let positions = unsafe {
+            let p = sys::ggml_new_tensor_1d(g.0, sys::GGML_TYPE_I32, tokens as i64);
+            let data = sys::ggml_get_data(p).cast::<i32>();
+            for i in 0..tokens {
+                *data.add(i) = i as i32;
+            }
+            p
+        };
+        // SAFETY: tensors of this context.
+        let out = unsafe {
+            sys::ggml_rope_ext(
+                g.0,
+                a,
+                positions,
+                std::ptr::null_mut(),
+                head_dim as i32,
+                0,
+                8192,
+                base,
+                1.0,
+                0.0,
+                1.0,
+                32.0,
+                1.0,
+            )
+        };
+        report(
+            "rope (tables + rope_i vs rope_ext)",
+            &rotated,
+            &g.compute(out, x.len()),
+        );
+
+        // Attention scores for one key/value head: q · kᵀ over head_dim.
+        let keys = 37usize;
+        let q = values(tokens * head_dim, 2, 2.0);
+        let k = values(keys * head_dim, 3, 2.0);
+        let qt = Tensor::from_vec(q.clone(), (tokens, head_dim), &device).unwrap();
+        let kt = Tensor::from_vec(k.clone(), (keys, head_dim), &device).unwrap();
+        let scores = qt
+            .matmul(&kt.t().unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let g = Ggml::new(scores.len() * 4);
+        let (a, b) = (
+            g.tensor(&[head_dim as i64, keys as i64], &k),
+            g.tensor(&[head_dim as i64, tokens as i64], &q),
+        );
+        // SAFETY: tensors of this context.
+        let out = unsafe { sys::ggml_mul_mat(g.0, a, b) };
+        report(
+            "attention product q·kᵀ (gemm vs mul_mat)",
+            &scores,
+            &g.compute(out, scores.len()),
+        );
+
+        // Softmax over the keys of each row.
+        let s = values(tokens * keys, 4, 8.0);
+        let ours = candle_nn::ops::softmax_last_dim(
+            &Tensor::from_vec(s.clone(), (tokens, keys), &device).unwrap(),
+        )
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+        let g = Ggml::new(s.len() * 4);
+        let a = g.tensor(&[keys as i64, tokens as i64], &s);
+        // SAFETY: a tensor of this context; no mask.
+        let out = unsafe { sys::ggml_soft_max_ext(g.0, a, std::ptr::null_mut(), 1.0, 0.0) };
+        report(
+            "softmax (softmax_last_dim vs soft_max_ext)",
+            &ours,
+            &g.compute(out, s.len()),
+        );
+
+        // Gated feed-forward: silu(gate) · up.
+        let width = 1536usize;
+        let gate = values(tokens * width, 5, 6.0);
+        let up = values(tokens * width, 6, 3.0);
+        let gt = Tensor::from_vec(gate.clone(), (tokens, width), &device).unwrap();
+        let ut = Tensor::from_vec(up.clone(), (tokens, width), &device).unwrap();
+        let ours = (candle_nn::ops::silu(&gt).unwrap() * ut)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let g = Ggml::new(gate.len() * 4);
+        let (a, b) = (
+            g.tensor(&[width as i64, tokens as i64], &gate),
+            g.tensor(&[width as i64, tokens as i64], &up),
+        );
+        // SAFETY: tensors of this context.
+        let out = unsafe { sys::ggml_swiglu_split(g.0, a, b) };
+        report(
+            "silu(gate)·up (silu vs swiglu_split)",
+            &ours,
+            &g.compute(out, gate.len()),
+        );
+    }
 }

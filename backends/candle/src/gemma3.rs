@@ -19,10 +19,10 @@
 
 use std::path::Path;
 
+use crate::ggml_ops::RmsNorm;
 use ambres_core::Error;
 use candle_core::quantized::{QMatMul, gguf_file};
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
-use candle_transformers::quantized_nn::RmsNorm;
 
 use crate::kernels::QLinear;
 use crate::kv_cache::{KvCache, check_positions};
@@ -292,10 +292,7 @@ impl Layer {
         }
         let (k, v) = (self.keys.append(&k)?, self.values.append(&v)?);
         let keys = position + length;
-        let repeat = heads / kv_heads;
-        let k = candle_transformers::utils::repeat_kv(k, repeat)?.contiguous()?;
-        let v = candle_transformers::utils::repeat_kv(v, repeat)?.contiguous()?;
-        let scores = (q.matmul(&k.t()?)? / (head_dim as f64).sqrt())?;
+        let scores = crate::llama::grouped_scores(&q, &k, kv_heads)?;
         let windowed = self.window.is_some_and(|w| keys > w);
         let scores = if length > 1 || windowed {
             scores.broadcast_add(&self.mask(length, position, device)?)?
@@ -303,11 +300,9 @@ impl Layer {
             scores
         };
         let weights = candle_nn::ops::softmax_last_dim(&scores)?;
-        let out =
-            weights
-                .matmul(&v)?
-                .transpose(1, 2)?
-                .reshape((batch, length, heads * head_dim))?;
+        let out = crate::llama::grouped_values(&weights, &v)?
+            .transpose(1, 2)?
+            .reshape((batch, length, heads * head_dim))?;
         self.o.forward(&out)
     }
 

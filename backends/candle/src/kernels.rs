@@ -1,18 +1,31 @@
-//! Quantized matrix products for the two GGUF formats that candle 0.11.1 multiplies with scalar code on
-//! x86: Q4_1 (every layer of SmolLM2-135M Q4_1) and Q5_0 (the query, key and feed-forward gate/up weights
-//! of Gemma 3 270M Q4_K_M). candle has AVX2 kernels for Q4_0, Q8_0 and the K-quants, not for these two;
-//! profiling SmolLM2 through candle put most of a decoding step in `BlockQ4_1::vec_dot_unopt`.
+//! Quantized matrix products for the GGUF formats that decide most of a decoding step on x86: Q4_1
+//! (every layer of SmolLM2-135M Q4_1), Q5_0 (the query, key and feed-forward gate/up weights of Gemma 3
+//! 270M Q4_K_M) and Q8_0 (both models' output layer). candle 0.11.1 multiplies Q4_1 and Q5_0 with scalar
+//! code on x86; profiling SmolLM2 through candle put most of a decoding step in `BlockQ4_1::vec_dot_unopt`.
 //!
-//! [`QLinear`] computes `x · Wᵀ` as candle's `QMatMul` does, bit for bit: each activation row is
-//! quantized to 8 bits per 32-value block (Q8_1 for Q4_1 weights, Q8_0 for Q5_0) with candle's rounding,
-//! each block's integer dot product is exact whatever the instructions, and the float part runs one output
-//! column per vector lane, block after block, with the same multiplications and additions in the same order
-//! (no fused multiply-add). Rows are computed independently, so a batch gives what the rows give one by
-//! one. The unit tests compare against candle's product on random weights.
+//! [`QLinear`] computes `x · Wᵀ` in the arithmetic of ggml's AVX2 code (the CPU backend of llama.cpp, and
+//! llamafile's tinyBLAS, which follows the same per-output arithmetic for Q5_0 and Q8_0), bit for bit:
+//! - each activation row is quantized to 8 bits per 32-value block, Q8_1 for Q4_1 weights and Q8_0 for the
+//!   others: `d = max|x| / 127` stored as f16, `q = x · (127 / max|x|)` rounded half to even, and Q8_1's
+//!   `s = f16(d · Σq)` with the unrounded `d`;
+//! - one output value keeps eight f32 lanes; lane `k` takes the exact integer dot product of elements
+//!   `4k..4k + 4` of each block and accumulates `fma(d_w · d_x, dot, lane)` block after block; the lanes are
+//!   then summed as ggml sums them (`(l_k + l_{k+4})`, pairs, last pair), and for Q4_1 a separately
+//!   accumulated `Σ fma(m_w, s_x)` is added.
 //!
-//! Used when the CPU has AVX2 and F16C (checked at run time, no `target-cpu` flag needed); other formats,
-//! other CPUs and GPU devices use candle's `QMatMul`. Work is split over candle's CPU thread pool (the
-//! threads candle uses for its own products), eight output columns at a time.
+//! Why the same arithmetic and not just a fast one: both backends round every quantized product's input to
+//! 8 bits, and that rounding turns a difference in the last bit of an input into a difference of one unit
+//! of the 8-bit scale, which the next layers amplify (tenths of a logit on SmolLM2). In ggml's arithmetic
+//! these products add no difference of their own. The unit tests compare against ggml's own functions
+//! (linked in through llama.cpp) bit for bit, against a scalar reference of the same arithmetic
+//! ([`reference_dot`], also the path of the columns past the last group of four) and against candle's
+//! product within a bound.
+//!
+//! Rows are computed independently, so a batch gives what its rows give one by one. Used when the CPU has
+//! AVX2, FMA and F16C (checked at run time, no `target-cpu` flag needed); other formats, other CPUs and GPU
+//! devices use candle's `QMatMul`. Work is split over candle's CPU thread pool (the threads candle uses for
+//! its own products), four output columns at a time; the four share each activation block's load and the
+//! conversion of their scales.
 
 use std::sync::Arc;
 
@@ -22,19 +35,20 @@ use half::f16;
 
 /// Values per quantization block (Q4_1, Q5_0, Q8_0, Q8_1).
 const BLOCK: usize = 32;
-/// Output columns one work item computes (one per lane of an AVX register of f32).
-const COLUMNS: usize = 8;
+/// Output columns one work item computes together.
+const COLUMNS: usize = 4;
+/// f32 lanes of an AVX register: the partial sums ggml keeps per output value.
+const LANES: usize = 8;
 
 /// The weight formats [`QLinear`] computes itself.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Format {
-    /// `d: f16, m: f16, qs: [u8; 16]`: value = d · nibble + m.
+    /// `d: f16, m: f16, qs: [u8; 16]`: value = d · nibble + m; activations in Q8_1.
     Q4_1,
-    /// `d: f16, qh: [u8; 4], qs: [u8; 16]`: value = d · (nibble | fifth bit << 4 − 16).
+    /// `d: f16, qh: [u8; 4], qs: [u8; 16]`: value = d · (nibble | fifth bit << 4 − 16); activations in Q8_0.
     Q5_0,
-    /// `d: f16, qs: [i8; 32]`: value = d · q. candle has an AVX2 product for it, but one that converts
-    /// both scales through a function call per block; this module computes the same per-column
-    /// vector arithmetic with the conversion inlined (Gemma 3's 262,144-row output layer, the SmolLM2 one).
+    /// `d: f16, qs: [i8; 32]`: value = d · q; activations in Q8_0. candle has an AVX2 product for it, but
+    /// with activations rounded its own way (half away from zero, `1 / d` as the multiplier).
     Q8_0,
 }
 
@@ -43,7 +57,7 @@ impl Format {
         match dtype {
             GgmlDType::Q4_1 => Some(Format::Q4_1),
             GgmlDType::Q5_0 => Some(Format::Q5_0),
-            GgmlDType::Q8_0 if q8_0_available() => Some(Format::Q8_0),
+            GgmlDType::Q8_0 => Some(Format::Q8_0),
             _ => None,
         }
     }
@@ -56,41 +70,22 @@ impl Format {
             Format::Q8_0 => 34,
         }
     }
+
+    /// The activations' format carries `s = d · Σq` (Q8_1).
+    fn with_sums(self) -> bool {
+        self == Format::Q4_1
+    }
 }
 
-/// Whether this CPU runs the kernels of this module (AVX2 and F16C, detected once).
+/// Whether this CPU runs the kernels of this module (AVX2, FMA and F16C, detected once).
 fn simd_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
         *AVAILABLE.get_or_init(|| {
             std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
                 && std::arch::is_x86_feature_detected!("f16c")
-        })
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// Whether Q8_0 runs here: candle's product for it is the per-column AVX2 one this module reproduces
-/// only on CPUs with AVX2 and FMA and without AVX-VNNI or AVX-512 VNNI (where candle repacks Q8_0
-/// into tiles and computes it another way, which this module leaves to candle). Read from CPUID, so
-/// a CPU that reports VNNI is left to candle even where the OS disabled it.
-fn q8_0_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *AVAILABLE.get_or_init(|| {
-            use std::arch::x86_64::__cpuid_count;
-            if !simd_available() || !std::arch::is_x86_feature_detected!("fma") {
-                return false;
-            }
-            let leaf7 = __cpuid_count(7, 0);
-            let avx512_vnni = leaf7.ecx & (1 << 11) != 0;
-            let avx_vnni = leaf7.eax >= 1 && __cpuid_count(7, 1).eax & (1 << 4) != 0;
-            !avx512_vnni && !avx_vnni
         })
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -103,7 +98,7 @@ fn q8_0_available() -> bool {
 /// the last dimension of `x`.
 #[derive(Clone, Debug)]
 pub(crate) enum QLinear {
-    /// candle's product (formats with a SIMD kernel in candle, other CPUs, GPU devices).
+    /// candle's product (formats this module does not compute, other CPUs, GPU devices).
     Candle(QMatMul),
     /// This module's product.
     Simd(SimdWeights),
@@ -146,7 +141,8 @@ impl Module for QLinear {
     }
 }
 
-/// Q4_1 or Q5_0 weights (out × in, row-major blocks as stored in the GGUF) for this module's kernels.
+/// Q4_1, Q5_0 or Q8_0 weights (out × in, row-major blocks as stored in the GGUF) for this module's
+/// kernels.
 #[derive(Clone, Debug)]
 pub(crate) struct SimdWeights {
     weights: Arc<QTensor>,
@@ -157,50 +153,57 @@ pub(crate) struct SimdWeights {
     inputs: usize,
 }
 
-/// Activation rows quantized to 8 bits per block, as candle quantizes them for the weight format.
+/// Activation rows quantized to 8 bits per block as ggml's `quantize_row_q8_0`/`quantize_row_q8_1`
+/// quantize them.
 struct Activations {
     /// `rows × blocks × 32` values.
     qs: Vec<i8>,
-    /// Block scales (an f16 widened).
+    /// Block scales `f16(max|x| / 127)`, widened.
     d: Vec<f32>,
-    /// Q8_1: the block's `d · Σq` as candle stores it (an f16 widened); Q8_0: unused (0).
+    /// Q8_1: `f16(d · Σq)` with the unrounded `d`, widened; Q8_0: empty.
     s: Vec<f32>,
-    /// The block's `Σq` (used by the Q5_0 kernel).
-    sums: Vec<i32>,
+    /// Blocks per row.
     blocks: usize,
 }
 
 impl Activations {
-    /// Quantizes `rows` rows of `x` (each `blocks · 32` long): Q8_1 when `with_s`, else Q8_0. Both follow
-    /// candle's `from_float`: `d = max|x| / 127` rounded to f16, `q = round(x / d)` with the reciprocal
-    /// of the unrounded `d`; Q8_1's `s` is `f16(Σq) · f16(d)` in f16 arithmetic.
-    fn quantize(x: &[f32], rows: usize, blocks: usize, with_s: bool) -> Self {
-        let mut qs = vec![0i8; rows * blocks * BLOCK];
-        let mut d = vec![0f32; rows * blocks];
-        let mut s = vec![0f32; rows * blocks];
-        let mut sums = vec![0i32; rows * blocks];
-        for (b, values) in x.chunks_exact(BLOCK).enumerate() {
-            let amax = values.iter().fold(0f32, |m, v| m.max(v.abs()));
-            let scale = amax / 127.0;
-            let inverse = if scale != 0.0 { 1.0 / scale } else { 0.0 };
-            let scale16 = f16::from_f32(scale);
-            let mut sum = 0i32;
-            for (q, &v) in qs[b * BLOCK..(b + 1) * BLOCK].iter_mut().zip(values) {
-                *q = (v * inverse).round() as i8;
-                sum += i32::from(*q);
-            }
-            d[b] = scale16.to_f32();
-            sums[b] = sum;
-            if with_s {
-                s[b] = (f16::from_f32(sum as f32) * scale16).to_f32();
-            }
+    /// Quantizes `x` (whole rows of `blocks · 32` values): Q8_1 when `with_sums`, else Q8_0.
+    fn quantize(x: &[f32], blocks: usize, with_sums: bool) -> Self {
+        let count = x.len() / BLOCK;
+        let mut qs = vec![0i8; count * BLOCK];
+        let mut d = vec![0f32; count];
+        let mut s = if with_sums {
+            vec![0f32; count]
+        } else {
+            Vec::new()
+        };
+        #[cfg(target_arch = "x86_64")]
+        if simd_available() {
+            // SAFETY: the features were detected.
+            unsafe { avx2::quantize(x, &mut qs, &mut d, &mut s, with_sums) };
+            return Activations { qs, d, s, blocks };
         }
-        Activations {
-            qs,
-            d,
-            s,
-            sums,
-            blocks,
+        quantize_blocks(x, &mut qs, &mut d, &mut s, with_sums);
+        Activations { qs, d, s, blocks }
+    }
+}
+
+/// The blocks of [`Activations::quantize`], into `qs`, `d` and (with sums) `s`.
+#[inline(always)]
+fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32], s: &mut [f32], with_sums: bool) {
+    for (b, values) in x.chunks_exact(BLOCK).enumerate() {
+        let amax = values.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let scale = amax / 127.0;
+        let multiplier = if amax != 0.0 { 127.0 / amax } else { 0.0 };
+        let mut sum = 0i32;
+        for (q, &v) in qs[b * BLOCK..(b + 1) * BLOCK].iter_mut().zip(values) {
+            // |v · multiplier| <= 127 (plus rounding), so the cast keeps the value.
+            *q = (v * multiplier).round_ties_even() as i8;
+            sum += i32::from(*q);
+        }
+        d[b] = f16::from_f32(scale).to_f32();
+        if with_sums {
+            s[b] = f16::from_f32(scale * sum as f32).to_f32();
         }
     }
 }
@@ -209,7 +212,7 @@ impl SimdWeights {
     /// `rows` rows of output (`outputs` wide) for `rows` activation rows, into `out`.
     fn product(&self, x: &[f32], rows: usize, out: &mut [f32]) -> Result<()> {
         let blocks = self.inputs / BLOCK;
-        let acts = Activations::quantize(x, rows, blocks, self.format == Format::Q4_1);
+        let acts = Activations::quantize(x, blocks, self.format.with_sums());
         let data = self.weights.data()?;
         let bytes: &[u8] = &data;
         let row_bytes = blocks * self.format.block_bytes();
@@ -227,36 +230,28 @@ impl SimdWeights {
         let group = |g: usize| {
             let col = g * COLUMNS;
             for row in 0..rows {
-                let mut sums = [0f32; COLUMNS];
                 #[cfg(target_arch = "x86_64")]
-                // SAFETY: `simd_available()` held when these weights were built (AVX2 and F16C); the
-                // weight rows `col..col + 8` and the activation row exist (checked above).
-                unsafe {
-                    avx2::columns8(format, bytes, row_bytes, col, &acts, row, &mut sums);
-                }
+                // SAFETY: `simd_available()` held when these weights were built (AVX2, FMA, F16C); the
+                // weight rows `col..col + 4` and the activation row exist (checked above).
+                let values = unsafe { avx2::columns4(format, bytes, row_bytes, col, &acts, row) };
                 #[cfg(not(target_arch = "x86_64"))]
-                for (c, sum) in sums.iter_mut().enumerate() {
-                    *sum = scalar_dot(format, &bytes[(col + c) * row_bytes..], &acts, row);
-                }
+                let values: [f32; COLUMNS] = std::array::from_fn(|c| {
+                    let start = (col + c) * row_bytes;
+                    reference_dot(format, &bytes[start..start + row_bytes], &acts, row)
+                });
                 // SAFETY: each (row, column) of `out` is written by exactly one work item (columns
-                // `col..col + 8` belong to group `g` alone), and `out` holds `rows · n` values.
+                // `col..col + 4` belong to group `g` alone), and `out` holds `rows · n` values.
                 unsafe {
                     let dst = (out_addr as *mut f32).add(row * n + col);
-                    std::ptr::copy_nonoverlapping(sums.as_ptr(), dst, COLUMNS);
+                    std::ptr::copy_nonoverlapping(values.as_ptr(), dst, COLUMNS);
                 }
             }
         };
         candle_core::utils::barrier_pool().execute_chunked(groups, |range| range.for_each(group));
         for col in groups * COLUMNS..n {
+            let weights = &bytes[col * row_bytes..(col + 1) * row_bytes];
             for row in 0..rows {
-                out[row * n + col] = match format {
-                    #[cfg(target_arch = "x86_64")]
-                    // SAFETY: as above; Q8_0 weights exist only where `q8_0_available()` held.
-                    Format::Q8_0 => unsafe {
-                        avx2::dot_q8_0(&bytes[col * row_bytes..], &acts, row)
-                    },
-                    _ => scalar_dot(format, &bytes[col * row_bytes..], &acts, row),
-                };
+                out[row * n + col] = reference_dot(format, weights, &acts, row);
             }
         }
         Ok(())
@@ -296,48 +291,56 @@ impl CustomOp1 for SimdWeights {
     }
 }
 
-/// One output value without SIMD (the columns past the last group of eight), as candle computes it.
-fn scalar_dot(format: Format, weights: &[u8], acts: &Activations, row: usize) -> f32 {
+/// The 32 values of a weight block as integers (the scale aside): Q4_1's nibbles (the offset `m` aside),
+/// Q5_0's five-bit values minus 16, Q8_0's bytes.
+fn block_values(format: Format, block: &[u8]) -> [i32; BLOCK] {
+    let half = BLOCK / 2;
+    match format {
+        Format::Q4_1 => std::array::from_fn(|i| {
+            let byte = block[4 + i % half];
+            i32::from(if i < half { byte & 0x0F } else { byte >> 4 })
+        }),
+        Format::Q5_0 => {
+            let qh = u32::from_le_bytes([block[2], block[3], block[4], block[5]]);
+            std::array::from_fn(|i| {
+                let byte = block[6 + i % half];
+                let nibble = if i < half { byte & 0x0F } else { byte >> 4 };
+                (i32::from(nibble) | (((qh >> i) & 1) << 4) as i32) - 16
+            })
+        }
+        Format::Q8_0 => std::array::from_fn(|i| i32::from(block[2 + i] as i8)),
+    }
+}
+
+/// One output value in the arithmetic of ggml's AVX2 products, without SIMD: weight row `weights` (its
+/// blocks from the start) with activation row `row`. Eight f32 lanes, lane `k` accumulating
+/// `fma(d_w · d_x, Σ elements 4k..4k + 4, lane)` block after block; the lanes summed as ggml's
+/// `hsum_float_8` sums them; for Q4_1 plus `Σ fma(m_w, s_x)`, accumulated on its own.
+fn reference_dot(format: Format, weights: &[u8], acts: &Activations, row: usize) -> f32 {
     let bb = format.block_bytes();
     let half = |b: &[u8]| f16::from_le_bytes([b[0], b[1]]).to_f32();
-    let mut sum = 0f32;
+    let mut lanes = [0f32; LANES];
+    let mut offsets = 0f32;
     for b in 0..acts.blocks {
         let block = &weights[b * bb..(b + 1) * bb];
         let a = row * acts.blocks + b;
         let y = &acts.qs[a * BLOCK..(a + 1) * BLOCK];
-        match format {
-            Format::Q4_1 => {
-                let qs = &block[4..20];
-                let mut dot = 0i32;
-                for j in 0..BLOCK / 2 {
-                    dot += i32::from(qs[j] & 0x0F) * i32::from(y[j])
-                        + i32::from(qs[j] >> 4) * i32::from(y[j + BLOCK / 2]);
-                }
-                sum += dot as f32 * half(&block[0..2]) * acts.d[a] + half(&block[2..4]) * acts.s[a];
-            }
-            Format::Q5_0 => {
-                let qh = u32::from_le_bytes([block[2], block[3], block[4], block[5]]);
-                let qs = &block[6..22];
-                let mut dot = 0i32;
-                for j in 0..BLOCK / 2 {
-                    let low = i32::from(qs[j] & 0x0F) | (((qh >> j) & 1) << 4) as i32;
-                    let high = i32::from(qs[j] >> 4) | (((qh >> (j + 16)) & 1) << 4) as i32;
-                    dot += (low - 16) * i32::from(y[j]) + (high - 16) * i32::from(y[j + BLOCK / 2]);
-                }
-                sum += dot as f32 * half(&block[0..2]) * acts.d[a];
-            }
-            Format::Q8_0 => {
-                // Not reached on x86 (`avx2::dot_q8_0` reproduces candle's vector order there).
-                let dot: i32 = block[2..34]
-                    .iter()
-                    .zip(y)
-                    .map(|(&w, &y)| i32::from(w as i8) * i32::from(y))
-                    .sum();
-                sum += dot as f32 * (half(&block[0..2]) * acts.d[a]);
-            }
+        let w = block_values(format, block);
+        let scale = half(&block[0..2]) * acts.d[a];
+        for (k, lane) in lanes.iter_mut().enumerate() {
+            let dot: i32 = (4 * k..4 * k + 4).map(|i| w[i] * i32::from(y[i])).sum();
+            *lane = scale.mul_add(dot as f32, *lane);
+        }
+        if format == Format::Q4_1 {
+            offsets = half(&block[2..4]).mul_add(acts.s[a], offsets);
         }
     }
-    sum
+    let quads: [f32; 4] = std::array::from_fn(|k| lanes[k + 4] + lanes[k]);
+    let sum = (quads[0] + quads[2]) + (quads[1] + quads[3]);
+    match format {
+        Format::Q4_1 => sum + offsets,
+        Format::Q5_0 | Format::Q8_0 => sum,
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -352,20 +355,19 @@ mod avx2 {
     #[target_feature(enable = "avx2")]
     unsafe fn nibbles(qs: *const u8) -> __m256i {
         // SAFETY: the caller passes 16 readable bytes.
-        let q = unsafe { _mm_loadu_si128(qs.cast()) };
-        let low = _mm_and_si128(q, _mm_set1_epi8(0x0F));
-        let high = _mm_and_si128(_mm_srli_epi16::<4>(q), _mm_set1_epi8(0x0F));
-        _mm256_set_m128i(high, low)
+        let q = unsafe { _mm_lddqu_si128(qs.cast()) };
+        let high = _mm_srli_epi16::<4>(q);
+        _mm256_and_si256(_mm256_set_m128i(high, q), _mm256_set1_epi8(0x0F))
     }
 
     /// Q5_0's fifth bits (`qh`, bit i for element i) as bytes 0x10 or 0.
     #[inline]
     #[target_feature(enable = "avx2")]
     unsafe fn fifth_bits(qh: *const u8) -> __m256i {
-        // SAFETY: the caller passes 4 readable bytes.
-        let bits = unsafe { std::ptr::read_unaligned(qh.cast::<i32>()) };
+        // SAFETY: the caller passes 16 readable bytes (the four of `qh` and the block after them).
+        let bits = unsafe { _mm_lddqu_si128(qh.cast()) };
         let spread = _mm256_shuffle_epi8(
-            _mm256_set1_epi32(bits),
+            _mm256_broadcastd_epi32(bits),
             _mm256_setr_epi8(
                 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 2, 2, 3, 3, 3, 3,
                 3, 3, 3, 3,
@@ -376,145 +378,180 @@ mod avx2 {
         _mm256_and_si256(set, _mm256_set1_epi8(0x10))
     }
 
-    /// Lane c of the result: the sum of the eight i32 lanes of `v[c]`.
+    /// The sum of the eight lanes, in ggml's `hsum_float_8` order.
     #[inline]
     #[target_feature(enable = "avx2")]
-    unsafe fn lane_sums(v: &[__m256i; COLUMNS]) -> __m256i {
-        let a = _mm256_hadd_epi32(_mm256_hadd_epi32(v[0], v[1]), _mm256_hadd_epi32(v[2], v[3]));
-        let b = _mm256_hadd_epi32(_mm256_hadd_epi32(v[4], v[5]), _mm256_hadd_epi32(v[6], v[7]));
-        _mm256_add_epi32(
-            _mm256_permute2x128_si256::<0x20>(a, b),
-            _mm256_permute2x128_si256::<0x31>(a, b),
-        )
+    unsafe fn hsum(x: __m256) -> f32 {
+        let r = _mm_add_ps(_mm256_extractf128_ps::<1>(x), _mm256_castps256_ps128(x));
+        let r = _mm_add_ps(r, _mm_movehl_ps(r, r));
+        _mm_cvtss_f32(_mm_add_ss(r, _mm_movehdup_ps(r)))
     }
 
-    /// The two f16 at the start of block `b` in eight weight rows (`first` is row 0's block, `offsets`
-    /// the rows' byte offsets from it), widened: Q4_1's (d, m); for Q5_0 the first is d (the second is
-    /// half of `qh`, unused).
-    #[inline]
-    #[target_feature(enable = "avx2,f16c")]
-    unsafe fn scales(first: *const u8, offsets: __m256i) -> (__m256, __m256) {
-        // SAFETY: the caller passes four readable bytes at each offset.
-        let words = unsafe { _mm256_i32gather_epi32::<1>(first.cast(), offsets) };
-        // Per 128-bit lane: the four first halves, then the four second halves.
-        let split = _mm256_shuffle_epi8(
-            words,
-            _mm256_setr_epi8(
-                0, 1, 4, 5, 8, 9, 12, 13, 2, 3, 6, 7, 10, 11, 14, 15, 0, 1, 4, 5, 8, 9, 12, 13, 2,
-                3, 6, 7, 10, 11, 14, 15,
-            ),
-        );
-        // Quarters (first 0–3, second 0–3, first 4–7, second 4–7) to (first 0–7, second 0–7).
-        let split = _mm256_permute4x64_epi64::<0xD8>(split);
-        (
-            _mm256_cvtph_ps(_mm256_castsi256_si128(split)),
-            _mm256_cvtph_ps(_mm256_extracti128_si256::<1>(split)),
-        )
-    }
-
-    /// `sums[c]` = the dot product of weight row `col + c` with activation row `row`, as candle's
-    /// scalar `vec_dot` computes it.
+    /// Output values `col..col + 4` (weight rows) for activation row `row`, as [`super::reference_dot`]
+    /// computes each.
     ///
     /// # Safety
-    /// The CPU has AVX2 and F16C; `weights` holds rows `col..col + 8` of `row_bytes` each; `acts`
+    /// The CPU has AVX2, FMA and F16C; `weights` holds rows `col..col + 4` of `row_bytes` each; `acts`
     /// holds row `row`.
-    #[target_feature(enable = "avx2,f16c")]
-    pub(super) unsafe fn columns8(
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub(super) unsafe fn columns4(
         format: Format,
         weights: &[u8],
         row_bytes: usize,
         col: usize,
         acts: &Activations,
         row: usize,
-        sums: &mut [f32; COLUMNS],
-    ) {
-        let bb = format.block_bytes();
+    ) -> [f32; COLUMNS] {
         assert!(weights.len() >= (col + COLUMNS) * row_bytes);
-        if format == Format::Q8_0 {
-            for (c, sum) in sums.iter_mut().enumerate() {
-                // SAFETY: row `col + c` lies inside `weights` (asserted above).
-                *sum = unsafe { dot_q8_0(&weights[(col + c) * row_bytes..], acts, row) };
-            }
-            return;
-        }
+        assert!(row_bytes >= acts.blocks * format.block_bytes());
         assert!(acts.d.len() >= (row + 1) * acts.blocks);
-        let stride = i32::try_from(row_bytes).expect("a weight row under 256 MiB");
-        assert!(stride.checked_mul(COLUMNS as i32).is_some());
-        let offsets = _mm256_mullo_epi32(
-            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
-            _mm256_set1_epi32(stride),
-        );
-        let base = weights.as_ptr();
-        let ones = _mm256_set1_epi16(1);
-        let mut acc = _mm256_setzero_ps();
-        for b in 0..acts.blocks {
-            let a = row * acts.blocks + b;
-            // SAFETY (all loads below): block `b` of rows `col..col + 8` lies inside `weights`, and
-            // activation block `a` inside `acts.qs` (asserted above).
-            let y = unsafe { _mm256_loadu_si256(acts.qs.as_ptr().add(a * BLOCK).cast()) };
-            let first = unsafe { base.add(col * row_bytes + b * bb) };
-            let mut products = [_mm256_setzero_si256(); COLUMNS];
-            for (c, p) in products.iter_mut().enumerate() {
-                let block = unsafe { first.add(c * row_bytes) };
-                let w = match format {
-                    Format::Q4_1 => unsafe { nibbles(block.add(4)) },
-                    Format::Q5_0 => unsafe {
-                        _mm256_or_si256(nibbles(block.add(6)), fifth_bits(block.add(2)))
-                    },
-                    Format::Q8_0 => unreachable!("Q8_0 returned above"),
-                };
-                // Unsigned weight bytes (at most 31) times signed activations: pairs fit in i16.
-                *p = _mm256_madd_epi16(_mm256_maddubs_epi16(w, y), ones);
+        assert!(!format.with_sums() || acts.s.len() >= (row + 1) * acts.blocks);
+        // SAFETY: the rows and the activation row exist (asserted above); the features are the caller's.
+        unsafe {
+            let weights = weights.as_ptr().add(col * row_bytes);
+            match format {
+                Format::Q4_1 => columns4_of::<Q4_1>(weights, row_bytes, acts, row),
+                Format::Q5_0 => columns4_of::<Q5_0>(weights, row_bytes, acts, row),
+                Format::Q8_0 => columns4_of::<Q8_0>(weights, row_bytes, acts, row),
             }
-            let mut dots = unsafe { lane_sums(&products) };
-            let (dw, mw) = unsafe { scales(first, offsets) };
-            let dy = _mm256_set1_ps(acts.d[a]);
-            let term = match format {
-                Format::Q4_1 => _mm256_add_ps(
-                    _mm256_mul_ps(_mm256_mul_ps(_mm256_cvtepi32_ps(dots), dw), dy),
-                    _mm256_mul_ps(mw, _mm256_set1_ps(acts.s[a])),
-                ),
-                Format::Q8_0 => unreachable!("Q8_0 returned above"),
-                Format::Q5_0 => {
-                    // Σ (u − 16)·y = Σ u·y − 16·Σ y, exact in integers.
-                    dots = _mm256_sub_epi32(dots, _mm256_set1_epi32(16 * acts.sums[a]));
-                    _mm256_mul_ps(_mm256_mul_ps(_mm256_cvtepi32_ps(dots), dw), dy)
-                }
-            };
-            acc = _mm256_add_ps(acc, term);
         }
-        // SAFETY: `sums` holds eight f32.
-        unsafe { _mm256_storeu_ps(sums.as_mut_ptr(), acc) };
     }
-    /// One Q8_0 output: weight row `weights` (its blocks from the start) with activation row `row`, in
-    /// the arithmetic of candle's AVX2 `vec_dot_q8_0_q8_0`: per block the scale product `d_w · d_a`, the
-    /// eight pair sums of `|w| · sign(a, w)` (saturating like it), a fused multiply-add into eight lanes;
-    /// then its horizontal sum.
+
+    /// [`Format`] as a constant, so that each format's loop is compiled on its own.
+    const Q4_1: u8 = 0;
+    const Q5_0: u8 = 1;
+    const Q8_0: u8 = 2;
+
+    /// [`columns4`] for one format, from the first block of the first of the four weight rows.
     ///
     /// # Safety
-    /// The CPU has AVX2, FMA and F16C; `weights` holds `acts.blocks` blocks; `acts` holds row `row`.
+    /// As [`columns4`], with `weights` at row `col`.
+    #[inline]
     #[target_feature(enable = "avx2,fma,f16c")]
-    pub(super) unsafe fn dot_q8_0(weights: &[u8], acts: &Activations, row: usize) -> f32 {
-        assert!(weights.len() >= acts.blocks * 34);
-        assert!(acts.d.len() >= (row + 1) * acts.blocks);
-        let ones = _mm256_set1_epi16(1);
-        let mut acc = _mm256_setzero_ps();
-        for b in 0..acts.blocks {
-            let a = row * acts.blocks + b;
-            // SAFETY: block `b` lies inside `weights` and activation block `a` inside `acts.qs`.
-            let block = unsafe { weights.as_ptr().add(b * 34) };
-            let bits = unsafe { std::ptr::read_unaligned(block.cast::<u16>()) };
-            let dw = _mm_cvtss_f32(_mm_cvtph_ps(_mm_cvtsi32_si128(i32::from(bits))));
-            let d = _mm256_set1_ps(dw * acts.d[a]);
-            let x = unsafe { _mm256_loadu_si256(block.add(2).cast()) };
-            let y = unsafe { _mm256_loadu_si256(acts.qs.as_ptr().add(a * BLOCK).cast()) };
-            let dot = _mm256_maddubs_epi16(_mm256_sign_epi8(x, x), _mm256_sign_epi8(y, x));
-            let q = _mm256_cvtepi32_ps(_mm256_madd_epi16(ones, dot));
-            acc = _mm256_fmadd_ps(d, q, acc);
+    unsafe fn columns4_of<const F: u8>(
+        weights: *const u8,
+        row_bytes: usize,
+        acts: &Activations,
+        row: usize,
+    ) -> [f32; COLUMNS] {
+        let bb = match F {
+            Q4_1 => 20,
+            Q5_0 => 22,
+            _ => 34,
+        };
+        // Pointers advanced with `wrapping_add` and no checked arithmetic in the loop: the tests run this
+        // crate optimised but with debug assertions, which would otherwise check every step.
+        let first = row * acts.blocks;
+        let mut ys = acts.qs.as_ptr().wrapping_add(first * BLOCK);
+        let mut dys = acts.d.as_ptr().wrapping_add(first);
+        let mut sys = if F == Q4_1 {
+            acts.s.as_ptr().wrapping_add(first)
+        } else {
+            std::ptr::null()
+        };
+        let mut rows: [*const u8; COLUMNS] =
+            std::array::from_fn(|c| weights.wrapping_add(c * row_bytes));
+        let ones16 = _mm256_set1_epi16(1);
+        let ones8 = _mm256_set1_epi8(1);
+        // Per 32-bit word (the first four bytes of a block): its first f16, then its second.
+        let split = _mm_setr_epi8(0, 1, 4, 5, 8, 9, 12, 13, 2, 3, 6, 7, 10, 11, 14, 15);
+        let mut acc = [_mm256_setzero_ps(); COLUMNS];
+        let mut offsets = _mm_setzero_ps();
+        for _ in 0..acts.blocks {
+            // SAFETY (all loads): the current block of the four rows and the current activation block
+            // exist (asserted by `columns4`).
+            // (`lddqu` rather than `loadu`: std's `loadu` is a copy, checked on every call when debug
+            // assertions are on, as in the tests.)
+            let y = unsafe { _mm256_lddqu_si256(ys.cast()) };
+            let dy = unsafe { _mm256_broadcast_ss(&*dys) };
+            // Each row's block starts with 16 readable bytes (blocks are 20, 22 or 34 bytes).
+            let head = |c: usize| unsafe { _mm_lddqu_si128(rows[c].cast()) };
+            let words = _mm_unpacklo_epi64(
+                _mm_unpacklo_epi32(head(0), head(1)),
+                _mm_unpacklo_epi32(head(2), head(3)),
+            );
+            // The four blocks' d (lanes 0–3) and second f16 (4–7: Q4_1's m).
+            let halves = _mm256_cvtph_ps(_mm_shuffle_epi8(words, split));
+            let scales = _mm256_mul_ps(halves, dy);
+            if F == Q4_1 {
+                let sy = unsafe { _mm_broadcast_ss(&*sys) };
+                offsets = _mm_fmadd_ps(_mm256_extractf128_ps::<1>(halves), sy, offsets);
+            }
+            // Q5_0: 16 · (the activations' sum per lane), to take the 16 off the weights exactly.
+            let offset16 = if F == Q5_0 {
+                _mm256_slli_epi32::<4>(_mm256_madd_epi16(_mm256_maddubs_epi16(ones8, y), ones16))
+            } else {
+                _mm256_setzero_si256()
+            };
+            let dot = |p: *const u8| -> __m256i {
+                // Each lane: the exact dot product of four elements (pairs fit in i16: weights are at
+                // most 31 unsigned, or |w| <= 128 against |y| <= 127).
+                match F {
+                    Q4_1 => unsafe {
+                        _mm256_madd_epi16(
+                            _mm256_maddubs_epi16(nibbles(p.wrapping_add(4)), y),
+                            ones16,
+                        )
+                    },
+                    Q5_0 => unsafe {
+                        let w = _mm256_or_si256(
+                            nibbles(p.wrapping_add(6)),
+                            fifth_bits(p.wrapping_add(2)),
+                        );
+                        _mm256_sub_epi32(
+                            _mm256_madd_epi16(_mm256_maddubs_epi16(w, y), ones16),
+                            offset16,
+                        )
+                    },
+                    _ => unsafe {
+                        let w = _mm256_lddqu_si256(p.wrapping_add(2).cast());
+                        let products =
+                            _mm256_maddubs_epi16(_mm256_sign_epi8(w, w), _mm256_sign_epi8(y, w));
+                        _mm256_madd_epi16(products, ones16)
+                    },
+                }
+            };
+            let (d0, d1, d2, d3) = (dot(rows[0]), dot(rows[1]), dot(rows[2]), dot(rows[3]));
+            let lane = |i: i32| _mm256_permutevar8x32_ps(scales, _mm256_set1_epi32(i));
+            acc[0] = _mm256_fmadd_ps(lane(0), _mm256_cvtepi32_ps(d0), acc[0]);
+            acc[1] = _mm256_fmadd_ps(lane(1), _mm256_cvtepi32_ps(d1), acc[1]);
+            acc[2] = _mm256_fmadd_ps(lane(2), _mm256_cvtepi32_ps(d2), acc[2]);
+            acc[3] = _mm256_fmadd_ps(lane(3), _mm256_cvtepi32_ps(d3), acc[3]);
+            for r in &mut rows {
+                *r = r.wrapping_add(bb);
+            }
+            ys = ys.wrapping_add(BLOCK);
+            dys = dys.wrapping_add(1);
+            if F == Q4_1 {
+                sys = sys.wrapping_add(1);
+            }
         }
-        let sum = _mm_add_ps(_mm256_extractf128_ps::<1>(acc), _mm256_castps256_ps128(acc));
-        let sum = _mm_add_ps(sum, _mm_movehl_ps(sum, sum));
-        _mm_cvtss_f32(_mm_add_ss(sum, _mm_movehdup_ps(sum)))
+        let mut out = acc.map(|lanes| unsafe { hsum(lanes) });
+        if F == Q4_1 {
+            let mut extra = [0f32; COLUMNS];
+            // SAFETY: `extra` holds four f32.
+            unsafe { _mm_storeu_ps(extra.as_mut_ptr(), offsets) };
+            for (value, extra) in out.iter_mut().zip(extra) {
+                *value += extra;
+            }
+        }
+        out
+    }
+
+    /// [`super::Activations::quantize`]'s block loop with AVX2 available (the rounding compiles to one
+    /// instruction instead of a call).
+    ///
+    /// # Safety
+    /// The CPU has AVX2, FMA and F16C.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub(super) unsafe fn quantize(
+        x: &[f32],
+        qs: &mut [i8],
+        d: &mut [f32],
+        s: &mut [f32],
+        with_sums: bool,
+    ) {
+        super::quantize_blocks(x, qs, d, s, with_sums);
     }
 }
 
@@ -535,51 +572,253 @@ mod tests {
             .collect()
     }
 
-    /// Our product against candle's `QMatMul` on the same quantized weights: equal bit for bit.
-    fn compare(dtype: GgmlDType, outputs: usize, inputs: usize, rows: usize) {
+    /// Activations with the edge cases of the 8-bit rounding: a zero block, a block of one large value,
+    /// and a block whose values land exactly halfway between two integers (max 127: multiplier 1).
+    fn activations(rows: usize, inputs: usize) -> Vec<f32> {
+        let mut x = values(rows * inputs, 11);
+        x[..BLOCK].fill(0.0);
+        if x.len() >= 3 * BLOCK {
+            x[BLOCK] = 1e4;
+            let ties = &mut x[2 * BLOCK..3 * BLOCK];
+            for (i, v) in ties.iter_mut().enumerate() {
+                *v = (i as f32 - 16.0) + 0.5;
+            }
+            ties[0] = 127.0;
+        }
+        x
+    }
+
+    /// ggml's own functions for a weight format, from the llama.cpp build linked into the tests: its
+    /// activation quantizer, the activations' block size and its dot product.
+    struct Ggml {
+        quantize: unsafe extern "C" fn(*const f32, *mut std::ffi::c_void, i64),
+        act_block_bytes: usize,
+        dot: unsafe extern "C" fn(
+            std::ffi::c_int,
+            *mut f32,
+            usize,
+            *const std::ffi::c_void,
+            usize,
+            *const std::ffi::c_void,
+            usize,
+            std::ffi::c_int,
+        ),
+    }
+
+    impl Ggml {
+        fn of(format: Format) -> Self {
+            use llama_cpp_sys_2 as sys;
+            let (weight, acts, act_block_bytes) = match format {
+                Format::Q4_1 => (sys::GGML_TYPE_Q4_1, sys::GGML_TYPE_Q8_1, 36),
+                Format::Q5_0 => (sys::GGML_TYPE_Q5_0, sys::GGML_TYPE_Q8_0, 34),
+                Format::Q8_0 => (sys::GGML_TYPE_Q8_0, sys::GGML_TYPE_Q8_0, 34),
+            };
+            // SAFETY: `ggml_cpu_init` may be called more than once; the traits are static tables.
+            unsafe {
+                sys::ggml_cpu_init();
+                let weight = &*sys::ggml_get_type_traits_cpu(weight);
+                assert_eq!(
+                    weight.vec_dot_type, acts,
+                    "{format:?}: ggml pairs it with another format"
+                );
+                let acts = &*sys::ggml_get_type_traits_cpu(acts);
+                Ggml {
+                    quantize: acts.from_float.expect("ggml quantizes activations"),
+                    act_block_bytes,
+                    dot: weight.vec_dot.expect("ggml has the product"),
+                }
+            }
+        }
+
+        /// Whether ggml was built with the instructions whose arithmetic this module follows.
+        fn follows_avx2() -> bool {
+            use llama_cpp_sys_2 as sys;
+            // SAFETY: plain queries of ggml's build.
+            unsafe {
+                sys::ggml_cpu_has_avx2() != 0
+                    && sys::ggml_cpu_has_fma() != 0
+                    && sys::ggml_cpu_has_f16c() != 0
+            }
+        }
+    }
+
+    /// Our product and ggml's on the same weights (quantized by candle, in GGUF's layout) and
+    /// activations: the quantized activations and every output equal bit for bit.
+    fn compare_with_ggml(dtype: GgmlDType, outputs: usize, inputs: usize, rows: usize) {
+        let format = Format::of(dtype).unwrap();
         let device = Device::Cpu;
         let w = Tensor::from_vec(values(outputs * inputs, 7), (outputs, inputs), &device).unwrap();
-        let q = || QTensor::quantize(&w, dtype).unwrap();
-        let ours = QLinear::from_qtensor(q()).unwrap();
-        if simd_available() {
-            assert!(
-                matches!(ours, QLinear::Simd(_)),
-                "{dtype:?} uses our kernel"
-            );
-        }
-        let theirs = QMatMul::from_qtensor(q()).unwrap();
-        let mut x = values(rows * inputs, 11);
-        // A zero block and a block of one large value: the scale edge cases of the 8-bit quantization.
-        x[..BLOCK].fill(0.0);
-        x[BLOCK] = 1e4;
-        let x = Tensor::from_vec(x, (1, rows, inputs), &device).unwrap();
-        let a = ours.forward(&x).unwrap();
-        let b = theirs.forward(&x).unwrap();
-        assert_eq!(a.dims(), [1, rows, outputs]);
-        let (a, b) = (
-            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        let q = QTensor::quantize(&w, dtype).unwrap();
+        let bytes = q.data().unwrap().to_vec();
+        let row_bytes = inputs / BLOCK * format.block_bytes();
+        let ours = QLinear::from_qtensor(q).unwrap();
+        assert!(
+            matches!(ours, QLinear::Simd(_)),
+            "{dtype:?} uses our kernel"
         );
-        for (i, (p, q)) in a.iter().zip(&b).enumerate() {
+        let x = activations(rows, inputs);
+        let ggml = Ggml::of(format);
+        let blocks = inputs / BLOCK;
+        let mut acts = vec![0u8; rows * blocks * ggml.act_block_bytes];
+        // SAFETY: `acts` holds the quantized blocks of all rows.
+        unsafe { (ggml.quantize)(x.as_ptr(), acts.as_mut_ptr().cast(), x.len() as i64) };
+        let mine = Activations::quantize(&x, blocks, format.with_sums());
+        let f16_bits = |b: &[u8]| u16::from_le_bytes([b[0], b[1]]);
+        for (i, block) in acts.chunks_exact(ggml.act_block_bytes).enumerate() {
             assert_eq!(
-                p.to_bits(),
-                q.to_bits(),
-                "{dtype:?} {outputs}x{inputs}, {rows} rows: value {i}: ours {p}, candle {q}"
+                f16_bits(block),
+                f16::from_f32(mine.d[i]).to_bits(),
+                "d of block {i}"
+            );
+            if format.with_sums() {
+                assert_eq!(
+                    f16_bits(&block[2..]),
+                    f16::from_f32(mine.s[i]).to_bits(),
+                    "s {i}"
+                );
+            }
+            let qs = &block[ggml.act_block_bytes - BLOCK..];
+            let expected: Vec<i8> = qs.iter().map(|&b| b as i8).collect();
+            assert_eq!(
+                &mine.qs[i * BLOCK..(i + 1) * BLOCK],
+                &expected[..],
+                "qs of block {i}"
             );
         }
-    }
-
-    #[test]
-    fn q4_1_products_equal_candles_bit_for_bit() {
-        for (outputs, inputs, rows) in [(192, 576, 1), (64, 64, 3), (13, 128, 2), (5, 64, 1)] {
-            compare(GgmlDType::Q4_1, outputs, inputs, rows);
+        let x = Tensor::from_vec(x, (rows, inputs), &device).unwrap();
+        let got = ours.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+        for (r, got) in got.iter().enumerate() {
+            for (o, value) in got.iter().enumerate() {
+                let mut expected = 0f32;
+                // SAFETY: weight row `o` and activation row `r` lie inside their buffers.
+                unsafe {
+                    (ggml.dot)(
+                        inputs as i32,
+                        &mut expected,
+                        0,
+                        bytes.as_ptr().add(o * row_bytes).cast(),
+                        0,
+                        acts.as_ptr().add(r * blocks * ggml.act_block_bytes).cast(),
+                        0,
+                        1,
+                    );
+                }
+                assert_eq!(
+                    value.to_bits(),
+                    expected.to_bits(),
+                    "{dtype:?} {outputs}x{inputs}, row {r}, output {o}: ours {value}, ggml {expected}"
+                );
+            }
         }
     }
 
+    const SHAPES: [(usize, usize, usize); 4] =
+        [(192, 576, 1), (64, 96, 3), (13, 128, 2), (5, 64, 1)];
+
     #[test]
-    fn q5_0_products_equal_candles_bit_for_bit() {
-        for (outputs, inputs, rows) in [(256, 640, 1), (64, 64, 3), (13, 128, 2), (5, 64, 1)] {
-            compare(GgmlDType::Q5_0, outputs, inputs, rows);
+    fn products_and_activations_equal_ggmls_bit_for_bit() {
+        if !simd_available() || !Ggml::follows_avx2() {
+            eprintln!("skipped: this CPU or this llama.cpp build has no AVX2, FMA and F16C");
+            return;
+        }
+        for dtype in [GgmlDType::Q4_1, GgmlDType::Q5_0, GgmlDType::Q8_0] {
+            for (outputs, inputs, rows) in SHAPES {
+                compare_with_ggml(dtype, outputs, inputs, rows);
+            }
+            // Gemma 3 270M's feed-forward width and SmolLM2's.
+            compare_with_ggml(dtype, 8, 2048, 1);
+            compare_with_ggml(dtype, 8, 1536, 2);
+        }
+    }
+
+    /// The scalar reference, written from ggml's arithmetic, on every output of our product.
+    #[test]
+    fn products_equal_the_scalar_reference_bit_for_bit() {
+        for dtype in [GgmlDType::Q4_1, GgmlDType::Q5_0, GgmlDType::Q8_0] {
+            let format = Format::of(dtype).unwrap();
+            for (outputs, inputs, rows) in SHAPES {
+                let w =
+                    Tensor::from_vec(values(outputs * inputs, 3), (outputs, inputs), &Device::Cpu)
+                        .unwrap();
+                let q = QTensor::quantize(&w, dtype).unwrap();
+                let bytes = q.data().unwrap().to_vec();
+                let layer = QLinear::from_qtensor(q).unwrap();
+                let x = activations(rows, inputs);
+                let acts = Activations::quantize(&x, inputs / BLOCK, format.with_sums());
+                let got = layer
+                    .forward(&Tensor::from_vec(x, (rows, inputs), &Device::Cpu).unwrap())
+                    .unwrap()
+                    .to_vec2::<f32>()
+                    .unwrap();
+                let row_bytes = inputs / BLOCK * format.block_bytes();
+                for (r, got) in got.iter().enumerate() {
+                    for (o, value) in got.iter().enumerate() {
+                        let weights = &bytes[o * row_bytes..(o + 1) * row_bytes];
+                        let expected = reference_dot(format, weights, &acts, r);
+                        assert_eq!(
+                            value.to_bits(),
+                            expected.to_bits(),
+                            "{dtype:?} row {r} output {o}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The 8-bit rounding itself: ties go to the even integer (candle rounds them away from zero), the
+    /// multiplier is 127 / max, a zero block is all zeros, Q8_1's s is d · Σq with the unrounded d.
+    #[test]
+    fn activations_round_as_ggml_does() {
+        let mut x = vec![0f32; 2 * BLOCK];
+        x[0] = 127.0;
+        x[1] = 2.5;
+        x[2] = -3.5;
+        x[3] = 0.5;
+        x[4] = -0.5;
+        let acts = Activations::quantize(&x, 2, true);
+        assert_eq!(&acts.qs[..5], &[127, 2, -4, 0, 0]);
+        assert_eq!(acts.d[0], f16::from_f32(1.0).to_f32());
+        assert_eq!(acts.s[0], f16::from_f32(125.0).to_f32());
+        assert!(acts.qs[BLOCK..].iter().all(|&q| q == 0));
+        assert_eq!((acts.d[1], acts.s[1]), (0.0, 0.0));
+        let q8_0 = Activations::quantize(&x, 2, false);
+        assert_eq!(q8_0.qs, acts.qs);
+        assert!(q8_0.s.is_empty());
+    }
+
+    /// Against candle's `QMatMul` on the same weights: the two round activations to 8 bits differently
+    /// (ties, the multiplier) and sum in another order, so they agree within a bound, not bit for bit.
+    #[test]
+    fn products_agree_with_candles_within_the_8_bit_rounding() {
+        for dtype in [GgmlDType::Q4_1, GgmlDType::Q5_0, GgmlDType::Q8_0] {
+            let (outputs, inputs, rows) = (96, 576, 2);
+            let device = Device::Cpu;
+            let w =
+                Tensor::from_vec(values(outputs * inputs, 5), (outputs, inputs), &device).unwrap();
+            let q = || QTensor::quantize(&w, dtype).unwrap();
+            let x = Tensor::from_vec(values(rows * inputs, 13), (rows, inputs), &device).unwrap();
+            let ours = QLinear::from_qtensor(q()).unwrap().forward(&x).unwrap();
+            let theirs = QMatMul::from_qtensor(q()).unwrap().forward(&x).unwrap();
+            let exact = x
+                .matmul(&q().dequantize(&device).unwrap().t().unwrap())
+                .unwrap();
+            let [ours, theirs, exact] =
+                [ours, theirs, exact].map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            let largest = exact.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let mut worst = 0f32;
+            for ((a, b), e) in ours.iter().zip(&theirs).zip(&exact) {
+                worst = worst.max((a - b).abs());
+                // Both are within the 8-bit rounding of the exact product of the quantized weights.
+                assert!(
+                    (a - e).abs() < 0.02 * largest,
+                    "{dtype:?}: ours {a}, exact {e}"
+                );
+            }
+            assert!(
+                worst < 0.01 * largest,
+                "{dtype:?}: ours and candle's differ by {worst}"
+            );
         }
     }
 
@@ -593,13 +832,6 @@ mod tests {
         for (r, expected) in batch.iter().enumerate() {
             let one = layer.forward(&x.narrow(0, r, 1).unwrap()).unwrap();
             assert_eq!(&one.to_vec2::<f32>().unwrap()[0], expected, "row {r}");
-        }
-    }
-
-    #[test]
-    fn q8_0_products_equal_candles_bit_for_bit() {
-        for (outputs, inputs, rows) in [(192, 576, 1), (64, 64, 3), (13, 128, 2), (5, 64, 1)] {
-            compare(GgmlDType::Q8_0, outputs, inputs, rows);
         }
     }
 

@@ -63,6 +63,7 @@
 
 mod folder;
 mod gemma3;
+mod ggml_ops;
 mod gguf;
 mod imageops;
 mod kernels;

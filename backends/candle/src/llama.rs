@@ -13,9 +13,9 @@
 //! file's `rope.freq_base`, when present, must be a number. Mixture-of-experts files
 //! (`llama.expert_count` > 1) load through `quantized_llama` instead ([`is_dense`]).
 
+use crate::ggml_ops::RmsNorm;
 use candle_core::quantized::{QMatMul, gguf_file};
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
-use candle_transformers::quantized_nn::RmsNorm;
 
 use crate::kernels::QLinear;
 use crate::kv_cache::{KvCache, check_positions};
@@ -249,10 +249,7 @@ impl Layer {
             self.values = KvCache::default();
         }
         let (k, v) = (self.keys.append(&k)?, self.values.append(&v)?);
-        let repeat = heads / kv_heads;
-        let k = candle_transformers::utils::repeat_kv(k, repeat)?;
-        let v = candle_transformers::utils::repeat_kv(v, repeat)?;
-        let scores = (q.matmul(&k.t()?)? / (head_dim as f64).sqrt())?;
+        let scores = grouped_scores(&q, &k, kv_heads)?;
         let scores = match mask {
             None => scores,
             Some(mask) => {
@@ -263,12 +260,36 @@ impl Layer {
             }
         };
         let weights = candle_nn::ops::softmax_last_dim(&scores)?;
-        let out = weights
-            .matmul(&v.contiguous()?)?
+        let out = grouped_values(&weights, &v)?
             .transpose(1, 2)?
             .reshape((batch, length, width))?;
         self.o.forward(&out)
     }
+}
+
+/// Attention scores `q · kᵀ / √head_dim` (batch, heads, length, keys) for grouped-query attention
+/// without repeating the cache per query head: the query heads that share a key/value head (head `h`
+/// uses key head `h / (heads / kv_heads)`, as candle-transformers' `repeat_kv` pairs them) are stacked as
+/// the rows of one product against that head's keys, read in place from the cache.
+pub(crate) fn grouped_scores(q: &Tensor, k: &Tensor, kv_heads: usize) -> Result<Tensor> {
+    let (batch, heads, length, head_dim) = q.dims4()?;
+    let keys = k.dim(2)?;
+    let q = q
+        .contiguous()?
+        .reshape((batch, kv_heads, heads / kv_heads * length, head_dim))?;
+    (q.matmul(&k.t()?)? / (head_dim as f64).sqrt())?.reshape((batch, heads, length, keys))
+}
+
+/// `weights · v` (batch, heads, length, head_dim) for attention weights (batch, heads, length, keys)
+/// over the key/value heads' values (batch, kv_heads, keys, head_dim), grouped as [`grouped_scores`].
+pub(crate) fn grouped_values(weights: &Tensor, v: &Tensor) -> Result<Tensor> {
+    let (batch, heads, length, keys) = weights.dims4()?;
+    let (_, kv_heads, _, head_dim) = v.dims4()?;
+    weights
+        .contiguous()?
+        .reshape((batch, kv_heads, heads / kv_heads * length, keys))?
+        .matmul(v)?
+        .reshape((batch, heads, length, head_dim))
 }
 
 #[cfg(test)]
@@ -283,5 +304,43 @@ mod tests {
         assert!((cos[2][0] - 2f32.cos()).abs() < 1e-6);
         assert!((sin[2][1] - 0.2f32.sin()).abs() < 1e-6);
         assert_eq!(cos.len(), 3);
+    }
+
+    #[test]
+    fn grouped_attention_equals_attention_over_repeated_heads() {
+        let device = Device::Cpu;
+        let seeded = |shape: (usize, usize, usize, usize), seed: u32| {
+            let n = shape.0 * shape.1 * shape.2 * shape.3;
+            let values: Vec<f32> = (0..n as u32)
+                .map(|i| ((i * 7919 + seed * 104_729) % 1000) as f32 / 500.0 - 1.0)
+                .collect();
+            Tensor::from_vec(values, shape, &device).unwrap()
+        };
+        // 6 query heads over 2 key/value heads, 3 queries, 5 keys read from a wider buffer (as the cache's
+        // view is).
+        let q = seeded((1, 6, 3, 4), 1);
+        let k = seeded((1, 2, 8, 4), 2).narrow(2, 0, 5).unwrap();
+        let v = seeded((1, 2, 8, 4), 3).narrow(2, 0, 5).unwrap();
+        let repeated = |t: &Tensor| candle_transformers::utils::repeat_kv(t.clone(), 3).unwrap();
+        let expected = (q.matmul(&repeated(&k).t().unwrap()).unwrap() / 2.0).unwrap();
+        let scores = grouped_scores(&q, &k, 2).unwrap();
+        assert_eq!(scores.dims(), [1, 6, 3, 5]);
+        let close = |a: &Tensor, b: &Tensor| {
+            let d = (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap();
+            d.to_scalar::<f32>().unwrap()
+        };
+        assert!(close(&scores, &expected) < 1e-6);
+        let weights = candle_nn::ops::softmax_last_dim(&scores).unwrap();
+        let expected = weights.matmul(&repeated(&v).contiguous().unwrap()).unwrap();
+        let out = grouped_values(&weights, &v).unwrap();
+        assert_eq!(out.dims(), [1, 6, 3, 4]);
+        assert!(close(&out, &expected) < 1e-6);
     }
 }

@@ -40,8 +40,10 @@ fn llama() -> Option<LlamaCppModel> {
     Some(
         MODEL
             .get_or_init(|| {
+                // One thread: llama.cpp's workers spin at a barrier after every operation, and on a
+                // shared machine a descheduled one stalls the rest (the parity bench measured 12x).
                 LlamaCppBuilder::new(path)
-                    .with_threads(2)
+                    .with_threads(1)
                     .with_context_size(2048)
                     .with_kv_cache(KvCache::F32)
                     .with_flash_attention(FlashAttention::Disabled)
