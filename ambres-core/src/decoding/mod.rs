@@ -91,7 +91,7 @@ pub enum Whitespace {
 /// | `max_recursion_depth` | 3 | how deep a recursive `$ref` is unrolled |
 /// | (other schema settings) | [`SchemaOptions::default`] | see [`CompileOptions::with_schema_options`] |
 /// | `max_regex_bytes` | 1 MiB | length of the regex a constraint compiles to |
-/// | `max_nfa_bytes` | 64 MiB | the Thompson NFA built from the regex; the regex terms of a derivative DFA |
+/// | `max_nfa_bytes` | 64 MiB | the Thompson NFA built from the regex; the regex terms of a derivative DFA (terms over it leave the regex to the NFA) |
 /// | `max_determinize_bytes` | 256 MiB | working memory while determinizing |
 /// | `max_dfa_bytes` | 256 MiB | the dense DFA; a lazily built DFA's table and state sets (or the terms its derivatives add) |
 /// | `max_dfa_states` | 100,000 | live states of the minimal DFA (the dense DFA before it is bounded by `max_dfa_bytes`); of a lazily built DFA, the states built so far |
