@@ -7,6 +7,11 @@
 //!   `scale = 1 / sqrt(mean + eps)` in f32, `y = (x · scale) · w`. candle-nn's `rms_norm` sums in f32 and
 //!   divides by the root, which differs in the last bits.
 //!
+//! - [`rope_interleaved`]: rotary positions over adjacent pairs (ggml's normal mode, the llama family) with
+//!   ggml's fused rotation: `x0' = fma(x0, cos, −(x1 · sin))`, `x1' = fma(x0, sin, x1 · cos)`, the form
+//!   llama.cpp's build of `rope_ext` computes (GCC contracts the C expression; checked against it by the
+//!   tests). candle-nn's `rope_i` rounds both products.
+//!
 //! Other devices and dtypes use candle's operation.
 
 use candle_core::quantized::QTensor;
@@ -41,6 +46,44 @@ impl Module for RmsNorm {
             candle_nn::ops::rms_norm(x, &self.weight, self.eps)
         }
     }
+}
+
+/// Rotary positions on adjacent pairs of `x` (batch, heads, length, dim) with `cos` and `sin` (length,
+/// dim / 2), in ggml's arithmetic on the CPU (candle-nn's `rope_i` elsewhere).
+pub(crate) fn rope_interleaved(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    if !x.device().is_cpu() || x.dtype() != DType::F32 {
+        return candle_nn::rotary_emb::rope_i(x, cos, sin);
+    }
+    let (batch, heads, length, dim) = x.dims4()?;
+    let pairs = dim / 2;
+    if dim % 2 != 0 || cos.dims() != [length, pairs] || sin.dims() != [length, pairs] {
+        candle_core::bail!(
+            "rope: input {:?} does not match tables {:?} and {:?}",
+            x.shape(),
+            cos.shape(),
+            sin.shape()
+        )
+    }
+    let values = x.flatten_all()?.to_vec1::<f32>()?;
+    let (cos, sin) = (
+        cos.flatten_all()?.to_vec1::<f32>()?,
+        sin.flatten_all()?.to_vec1::<f32>()?,
+    );
+    let mut out = vec![0f32; values.len()];
+    for (row, (src, dst)) in values
+        .chunks_exact(dim)
+        .zip(out.chunks_exact_mut(dim))
+        .enumerate()
+    {
+        let at = row % length * pairs;
+        let (c, s) = (&cos[at..at + pairs], &sin[at..at + pairs]);
+        for k in 0..pairs {
+            let (x0, x1) = (src[2 * k], src[2 * k + 1]);
+            dst[2 * k] = x0.mul_add(c[k], -(x1 * s[k]));
+            dst[2 * k + 1] = x0.mul_add(s[k], x1 * c[k]);
+        }
+    }
+    Tensor::from_vec(out, (batch, heads, length, dim), x.device())
 }
 
 /// The CPU operation behind [`RmsNorm`].
@@ -188,6 +231,95 @@ mod tests {
                 theirs.len()
             );
         }
+    }
+
+    /// ggml's `rope_ext` in its normal mode (adjacent pairs), positions `0..length`, on `x` laid out as
+    /// (length, heads, dim).
+    fn ggml_rope(x: &[f32], heads: usize, length: usize, dim: usize, base: f32) -> Vec<f32> {
+        use llama_cpp_sys_2 as sys;
+        // SAFETY: a private ggml context sized for the tensors and the graph; each tensor written within
+        // its size before the graph runs; freed at the end.
+        unsafe {
+            sys::ggml_cpu_init();
+            let ctx = sys::ggml_init(sys::ggml_init_params {
+                mem_size: 8 * x.len() + (1 << 20),
+                mem_buffer: std::ptr::null_mut(),
+                no_alloc: false,
+            });
+            assert!(!ctx.is_null());
+            let a = sys::ggml_new_tensor_3d(
+                ctx,
+                sys::GGML_TYPE_F32,
+                dim as i64,
+                heads as i64,
+                length as i64,
+            );
+            std::ptr::copy_nonoverlapping(x.as_ptr(), sys::ggml_get_data_f32(a), x.len());
+            let positions = sys::ggml_new_tensor_1d(ctx, sys::GGML_TYPE_I32, length as i64);
+            let p = sys::ggml_get_data(positions).cast::<i32>();
+            for i in 0..length {
+                *p.add(i) = i as i32;
+            }
+            let out = sys::ggml_rope_ext(
+                ctx,
+                a,
+                positions,
+                std::ptr::null_mut(),
+                dim as i32,
+                0,
+                8192,
+                base,
+                1.0,
+                0.0,
+                1.0,
+                32.0,
+                1.0,
+            );
+            let graph = sys::ggml_new_graph(ctx);
+            sys::ggml_build_forward_expand(graph, out);
+            sys::ggml_graph_compute_with_ctx(ctx, graph, 1);
+            let values = std::slice::from_raw_parts(sys::ggml_get_data_f32(out), x.len()).to_vec();
+            sys::ggml_free(ctx);
+            values
+        }
+    }
+
+    #[test]
+    fn rotary_positions_equal_ggmls_bit_for_bit() {
+        let device = Device::Cpu;
+        // SmolLM2's head size and base, and a small one.
+        for (heads, length, dim, base) in [(9, 40, 64, 100_000f32), (2, 7, 8, 10_000.0)] {
+            let x = values(heads * length * dim, 7, 3.0);
+            let (cos, sin) = crate::llama::rotary_tables(dim, base, length, &device).unwrap();
+            let input = Tensor::from_vec(x.clone(), (1, length, heads, dim), &device)
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap();
+            let ours = rope_interleaved(&input, &cos, &sin)
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let theirs = ggml_rope(&x, heads, length, dim, base);
+            for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+                assert_eq!(
+                    a.to_bits(),
+                    b.to_bits(),
+                    "{dim}: value {i}: ours {a}, ggml {b}"
+                );
+            }
+        }
+        let x = Tensor::zeros((1, 1, 3, 8), DType::F32, &device).unwrap();
+        let (cos, sin) = crate::llama::rotary_tables(8, 10_000.0, 2, &device).unwrap();
+        assert!(
+            rope_interleaved(&x, &cos, &sin).is_err(),
+            "tables for 2 positions, 3 given"
+        );
     }
 
     #[test]

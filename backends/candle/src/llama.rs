@@ -15,7 +15,7 @@
 
 use crate::ggml_ops::RmsNorm;
 use candle_core::quantized::{QMatMul, gguf_file};
-use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
+use candle_core::{Device, IndexOp, Module, Result, Tensor};
 
 use crate::kernels::QLinear;
 use crate::kv_cache::{KvCache, check_positions};
@@ -191,25 +191,32 @@ impl Llama {
     }
 }
 
-/// Cosine and sine of `position · base^(−i / dim)` for the even `i < dim`, positions `0..max_positions`
-/// (as `quantized_llama` computes them).
-fn rotary_tables(
+/// Cosine and sine of the rotary angles for positions `0..max_positions`, pairs `0..dim / 2`, as ggml's
+/// `rope_ext` computes them (llama.cpp): the angle starts at the position and is multiplied by
+/// `base^(−2 / dim)` from one pair to the next, in f32 (candle-transformers multiplies the position by
+/// `1 / base^(i / dim)`, which differs in the last bits).
+pub(crate) fn rotary_tables(
     dim: usize,
     base: f32,
     max_positions: usize,
     device: &Device,
 ) -> Result<(Tensor, Tensor)> {
-    let theta: Vec<f32> = (0..dim)
-        .step_by(2)
-        .map(|i| 1f32 / base.powf(i as f32 / dim as f32))
-        .collect();
-    let count = theta.len();
-    let theta = Tensor::new(theta.as_slice(), device)?;
-    let angles = Tensor::arange(0, max_positions as u32, device)?
-        .to_dtype(DType::F32)?
-        .reshape((max_positions, 1))?
-        .matmul(&theta.reshape((1, count))?)?;
-    Ok((angles.cos()?, angles.sin()?))
+    let ratio = base.powf(-2.0 / dim as f32);
+    let pairs = dim / 2;
+    let mut cos = Vec::with_capacity(max_positions * pairs);
+    let mut sin = Vec::with_capacity(max_positions * pairs);
+    for position in 0..max_positions {
+        let mut theta = position as f32;
+        for _ in 0..pairs {
+            cos.push(theta.cos());
+            sin.push(theta.sin());
+            theta *= ratio;
+        }
+    }
+    Ok((
+        Tensor::from_vec(cos, (max_positions, pairs), device)?,
+        Tensor::from_vec(sin, (max_positions, pairs), device)?,
+    ))
 }
 
 impl Layer {
@@ -225,7 +232,7 @@ impl Layer {
         let rotate = |t: Tensor| -> Result<Tensor> {
             let cos = cos.narrow(0, position, length)?;
             let sin = sin.narrow(0, position, length)?;
-            candle_nn::rotary_emb::rope_i(&t.contiguous()?, &cos, &sin)
+            crate::ggml_ops::rope_interleaved(&t.contiguous()?, &cos, &sin)
         };
         let q = self
             .q
@@ -304,6 +311,7 @@ mod tests {
         assert!((cos[2][0] - 2f32.cos()).abs() < 1e-6);
         assert!((sin[2][1] - 0.2f32.sin()).abs() < 1e-6);
         assert_eq!(cos.len(), 3);
+        assert_eq!(cos[0], [1.0, 1.0]);
     }
 
     #[test]
