@@ -417,15 +417,14 @@ impl Automaton {
             return None;
         }
         let grown = derived.memory_bytes().saturating_sub(derived.base_bytes) + STATE_BYTES;
-        let table_bytes = (id + 1) * self.class_count * 4;
-        if grown + table_bytes > derived.limits.dfa_bytes {
+        let capacity = grown_capacity(&self.table, self.class_count);
+        if grown + capacity * 4 > derived.limits.dfa_bytes {
             self.failed = Some(bytes_limit(derived.limits.dfa_bytes, id));
             return None;
         }
         derived.ids.insert(term, id as u32);
         derived.states.push(term);
-        self.table
-            .extend(std::iter::repeat_n(UNKNOWN, self.class_count));
+        push_row(&mut self.table, capacity, self.class_count);
         self.accepting.push(derived.terms.nullable(term));
         self.distance.push(derived.terms.distance(term));
         self.loops.push(0);
@@ -445,12 +444,12 @@ impl Automaton {
         }
         let id = lazy.sets.len();
         let set_bytes = lazy.set_bytes + lazy.members.len() * 8 + 64;
-        let table_bytes = (id + 1) * self.class_count * 4;
+        let capacity = grown_capacity(&self.table, self.class_count);
         if id >= lazy.limits.dfa_states {
             self.failed = Some(states_limit(id));
             return None;
         }
-        if set_bytes + table_bytes > lazy.limits.dfa_bytes {
+        if set_bytes + capacity * 4 > lazy.limits.dfa_bytes {
             self.failed = Some(bytes_limit(lazy.limits.dfa_bytes, id));
             return None;
         }
@@ -464,8 +463,7 @@ impl Automaton {
         lazy.set_bytes = set_bytes;
         lazy.ids.insert(Arc::clone(&set), id as u32);
         lazy.sets.push(set);
-        self.table
-            .extend(std::iter::repeat_n(UNKNOWN, self.class_count));
+        push_row(&mut self.table, capacity, self.class_count);
         self.accepting.push(accepting);
         self.distance.push(distance);
         self.loops.push(0);
@@ -553,6 +551,27 @@ impl Automaton {
         }
         current.iter().all(|&s| s == home)
     }
+}
+
+/// The table's capacity (entries) once one more row of `class_count` entries is pushed: unchanged when
+/// it fits, otherwise doubled (or just enough, when more). The byte limits are checked against it, since
+/// it is what is allocated and what [`Automaton::memory_bytes`] reports.
+fn grown_capacity(table: &Vec<u32>, class_count: usize) -> usize {
+    let need = table.len() + class_count;
+    if need <= table.capacity() {
+        table.capacity()
+    } else {
+        need.max(2 * table.capacity())
+    }
+}
+
+/// Pushes a row of unknown transitions, growing the table to exactly `capacity` (from [`grown_capacity`])
+/// when it must grow, so that the checked capacity is the allocated one.
+fn push_row(table: &mut Vec<u32>, capacity: usize, class_count: usize) {
+    if capacity > table.capacity() {
+        table.reserve_exact(capacity - table.len());
+    }
+    table.extend(std::iter::repeat_n(UNKNOWN, class_count));
 }
 
 /// Bytes a derivative state holds besides its table row: its term id and its map entry.
@@ -904,6 +923,36 @@ mod tests {
                 })
             ));
             assert!(dfa.memory_bytes() > 0);
+        }
+    }
+
+    #[test]
+    fn the_byte_limit_holds_for_the_allocated_table() {
+        // Many byte classes, so that rows outweigh the rest. Every limit, from a few rows up: the table's capacity (what growth allocated, what
+        // memory_bytes reports) stays within max_dfa_bytes, not only its length.
+        for how in [Determinize::Derivatives, Determinize::Nfa] {
+            let mut hit = 0;
+            for dfa_bytes in (64..20_000).step_by(61) {
+                let mut small = limits();
+                small.dfa_bytes = dfa_bytes;
+                // Under a few rows not even the start state fits: a typed error.
+                let Ok(mut dfa) = build("[13579bdfhjlnprtvxz]{400}", small, how) else {
+                    continue;
+                };
+                let mut state = dfa.start();
+                while state != DEAD {
+                    state = dfa.next(state, b'1');
+                }
+                if dfa.take_failure().is_some() {
+                    hit += 1;
+                }
+                assert!(
+                    dfa.table.capacity() * 4 <= dfa_bytes,
+                    "{how:?}: {} table bytes allocated under a {dfa_bytes}-byte limit",
+                    dfa.table.capacity() * 4
+                );
+            }
+            assert!(hit > 200, "{how:?}: the limit was hit only {hit} times");
         }
     }
 
