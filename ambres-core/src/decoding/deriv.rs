@@ -272,17 +272,20 @@ impl Terms {
     /// Each (term, byte) is derived once and remembered, so that the states a walk reaches share the
     /// derivatives of their common parts (the optional members after the one just read, say).
     pub fn derive(&mut self, term: TermId, byte: u8) -> TermId {
-        // What a byte comparison decides is not remembered (a lookup would cost more).
+        // The byte rules (Nothing, Empty, Bytes, Literal) live here and in `may_start_with`, and what a
+        // byte comparison decides is not remembered (a lookup would cost more).
         if !self.may_start_with(term, byte) {
             return NOTHING;
         }
         match &self.terms[term as usize] {
+            // `may_start_with` refused these, and checked a range's or a literal's first byte.
+            Term::Nothing | Term::Empty => return NOTHING,
             Term::Bytes(..) => return EMPTY,
             Term::Literal(bytes) => {
                 let rest = bytes[1..].to_vec();
                 return self.literal(&rest);
             }
-            _ => {}
+            Term::Alt(_) | Term::Repeat(..) | Term::Concat(..) => {}
         }
         if let Some(&known) = self.derivatives.get(&(term, byte)) {
             return known;
@@ -308,24 +311,11 @@ impl Terms {
         }
     }
 
-    /// [`Terms::derive`] of a pair not derived before.
+    /// [`Terms::derive`] of a composite term (Alt, Repeat, Concat) not derived before by `byte`.
     fn derive_new(&mut self, term: TermId, byte: u8) -> TermId {
         match &self.terms[term as usize] {
-            Term::Nothing | Term::Empty => NOTHING,
-            &Term::Bytes(lo, hi) => {
-                if (lo..=hi).contains(&byte) {
-                    EMPTY
-                } else {
-                    NOTHING
-                }
-            }
-            Term::Literal(bytes) => {
-                if bytes[0] == byte {
-                    let rest = bytes[1..].to_vec();
-                    self.literal(&rest)
-                } else {
-                    NOTHING
-                }
+            Term::Nothing | Term::Empty | Term::Bytes(..) | Term::Literal(_) => {
+                unreachable!("derive decides the byte rules before the memo")
             }
             Term::Alt(items) => {
                 let items = items.clone();
