@@ -28,7 +28,7 @@ use std::sync::Arc;
 
 use regex_automata::nfa::thompson::{NFA, State};
 
-use super::deriv::{NOTHING, TermId, Terms};
+use super::deriv::{NOTHING, TermId, Terms, table_bytes};
 use super::dfa::{ByteDfa, DEAD, DfaLimits};
 use crate::error::{Error, Result};
 
@@ -94,6 +94,7 @@ struct Lazy {
     ids: HashMap<Arc<[u32]>, u32>,
     /// One byte of each class.
     representatives: Vec<u8>,
+    /// Bytes of the sets' own allocations (their members and reference counts).
     set_bytes: usize,
     limits: DfaLimits,
     // Scratch for closures.
@@ -355,7 +356,7 @@ impl Automaton {
     /// (allocations: vector capacities, not lengths).
     pub fn memory_bytes(&self) -> usize {
         let lazy = self.lazy.as_ref().map_or(0, |lazy| {
-            lazy.set_bytes + lazy.nfa.memory_usage() + lazy.nfa_distance.capacity() * 4
+            lazy.memory_bytes() + lazy.nfa.memory_usage() + lazy.nfa_distance.capacity() * 4
         });
         let derived = self.derived.as_ref().map_or(0, Derived::memory_bytes);
         self.table.capacity() * 4
@@ -443,13 +444,14 @@ impl Automaton {
             return Some(id);
         }
         let id = lazy.sets.len();
-        let set_bytes = lazy.set_bytes + lazy.members.len() * 8 + 64;
+        let set_bytes = std::mem::size_of_val(lazy.members.as_slice()) + SET_HEADER_BYTES;
         let capacity = grown_capacity(&self.table, self.class_count);
         if id >= lazy.limits.dfa_states {
             self.failed = Some(states_limit(id));
             return None;
         }
-        if set_bytes + capacity * 4 > lazy.limits.dfa_bytes {
+        let grown = lazy.memory_bytes() + set_bytes + SET_STATE_BYTES;
+        if grown + capacity * 4 > lazy.limits.dfa_bytes {
             self.failed = Some(bytes_limit(lazy.limits.dfa_bytes, id));
             return None;
         }
@@ -460,7 +462,7 @@ impl Automaton {
             accepting |= matches!(lazy.nfa.state(member.into_state_id()), State::Match { .. });
             distance = distance.min(lazy.nfa_distance[member as usize]);
         }
-        lazy.set_bytes = set_bytes;
+        lazy.set_bytes += set_bytes;
         lazy.ids.insert(Arc::clone(&set), id as u32);
         lazy.sets.push(set);
         push_row(&mut self.table, capacity, self.class_count);
@@ -580,11 +582,16 @@ const STATE_BYTES: usize = 16;
 impl Derived {
     /// The terms, each state's term and the term → state map (its capacity, a control byte per bucket).
     fn memory_bytes(&self) -> usize {
-        self.terms.memory_bytes()
-            + self.states.capacity() * 4
-            + self.ids.capacity() * 8 / 7 * (std::mem::size_of::<(TermId, u32)>() + 1)
+        self.terms.memory_bytes() + self.states.capacity() * 4 + table_bytes(&self.ids)
     }
 }
+
+/// Bytes a set's allocation holds besides its members: the two reference counts.
+const SET_HEADER_BYTES: usize = 16;
+
+/// Bytes a lazy state holds besides its table row and its set: its entry in `sets` and in `ids`.
+const SET_STATE_BYTES: usize =
+    std::mem::size_of::<Arc<[u32]>>() + std::mem::size_of::<(Arc<[u32]>, u32)>() + 1;
 
 fn states_limit(states: usize) -> Error {
     Error::LimitExceeded {
@@ -607,6 +614,14 @@ fn bytes_limit(limit: usize, states: usize) -> Error {
 }
 
 impl Lazy {
+    /// The sets (their allocations and the list of them) and the set → state map (its capacity, a
+    /// control byte per bucket); the NFA and the scratch are not counted.
+    fn memory_bytes(&self) -> usize {
+        self.set_bytes
+            + self.sets.capacity() * std::mem::size_of::<Arc<[u32]>>()
+            + table_bytes(&self.ids)
+    }
+
     /// Starts a new scratch set.
     fn begin(&mut self) {
         self.members.clear();

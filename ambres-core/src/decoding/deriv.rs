@@ -115,6 +115,12 @@ impl Hasher for TermHasher {
 
 type TermMap<K, V> = HashMap<K, V, BuildHasherDefault<TermHasher>>;
 
+/// Bytes a hash table allocates: its buckets (capacity / 7 × 8), each an entry and a control byte. The
+/// one estimate for every map whose size counts towards a limit.
+pub(crate) fn table_bytes<K, V, S>(map: &HashMap<K, V, S>) -> usize {
+    map.capacity() * 8 / 7 * (std::mem::size_of::<(K, V)>() + 1)
+}
+
 /// An arena of hash-consed terms.
 #[derive(Debug)]
 pub(crate) struct Terms {
@@ -205,14 +211,10 @@ impl Terms {
     /// Bytes held: the arena's and the maps' allocations (capacities, not lengths: a vector or table
     /// holds up to twice what it uses) and the terms' payloads.
     pub fn memory_bytes(&self) -> usize {
-        // A hash table holds one control byte per bucket besides the entry.
-        fn table<K, V>(map: &TermMap<K, V>) -> usize {
-            map.capacity() * 8 / 7 * (std::mem::size_of::<(K, V)>() + 1)
-        }
         self.terms.capacity() * std::mem::size_of::<Term>()
             + self.info.capacity() * std::mem::size_of::<Info>()
-            + table(&self.ids)
-            + table(&self.derivatives)
+            + table_bytes(&self.ids)
+            + table_bytes(&self.derivatives)
             + self.payload_bytes
     }
 
