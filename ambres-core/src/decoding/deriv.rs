@@ -1410,6 +1410,80 @@ mod tests {
         assert_eq!(terms.derive(rest, b'}'), EMPTY);
         assert_eq!(terms.derivatives.len(), known);
         assert!(terms.memory_bytes() > 0);
+        // Every remembered value is the derivative: from each rest, by `,` as well as `}`.
+        let (mut terms, root) = parse("(?:,a)?(?:,b)?(?:,c)?}");
+        let mut rest = root;
+        while let Term::Concat(_, tail) = terms.terms[rest as usize] {
+            terms.derive(rest, b',');
+            terms.derive(rest, b'}');
+            rest = tail;
+        }
+        assert_remembered_derivatives_are_fresh(&mut terms);
+    }
+
+    /// A structural copy of `term` of `from` in `into` (the same ids inside `into`'s own numbering).
+    fn copy_term(from: &Terms, term: TermId, into: &mut Terms) -> TermId {
+        let info = from.info[term as usize];
+        let copied = match &from.terms[term as usize] {
+            Term::Nothing => return NOTHING,
+            Term::Empty => return EMPTY,
+            leaf @ (Term::Bytes(..) | Term::Literal(_)) => leaf.clone(),
+            &Term::Concat(head, tail) => {
+                Term::Concat(copy_term(from, head, into), copy_term(from, tail, into))
+            }
+            Term::Alt(items) => {
+                Term::Alt(items.iter().map(|&i| copy_term(from, i, into)).collect())
+            }
+            &Term::Repeat(body, min, max) => Term::Repeat(copy_term(from, body, into), min, max),
+        };
+        into.intern(copied, info)
+    }
+
+    /// Compares every remembered `(term, byte) -> value` of `terms` with the derivative a new `Terms`
+    /// (an empty memo) computes: the same nullability and distance after every text of up to three
+    /// bytes over the bytes the tests use.
+    fn assert_remembered_derivatives_are_fresh(terms: &mut Terms) {
+        let alphabet = [b',', b'a', b'b', b'c', b'}', b'x'];
+        let mut texts: Vec<Vec<u8>> = vec![Vec::new()];
+        for len in 0..3 {
+            let longer: Vec<Vec<u8>> = texts
+                .iter()
+                .filter(|text| text.len() == len)
+                .flat_map(|text| {
+                    alphabet.iter().map(|&byte| {
+                        let mut text = text.clone();
+                        text.push(byte);
+                        text
+                    })
+                })
+                .collect();
+            texts.extend(longer);
+        }
+        let remembered: Vec<((TermId, u8), TermId)> = terms
+            .derivatives
+            .iter()
+            .map(|(&key, &value)| (key, value))
+            .collect();
+        assert!(remembered.len() >= 6, "{} remembered", remembered.len());
+        for ((term, byte), value) in remembered {
+            for text in &texts {
+                let mut fresh = Terms::new();
+                let copied = copy_term(terms, term, &mut fresh);
+                let mut expected = fresh.derive(copied, byte);
+                let mut got = value;
+                for &next in text {
+                    expected = fresh.derive(expected, next);
+                    got = terms.derive(got, next);
+                }
+                assert_eq!(
+                    (terms.nullable(got), terms.distance(got)),
+                    (fresh.nullable(expected), fresh.distance(expected)),
+                    "remembered derivative of term {term} by {:?}, then {:?}",
+                    byte as char,
+                    String::from_utf8_lossy(text)
+                );
+            }
+        }
     }
 
     /// A count of `u32::MAX` is a count, not "unbounded": such a repetition is not read as terms.
