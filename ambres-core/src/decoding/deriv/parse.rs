@@ -1,0 +1,557 @@
+//! The own regex parser of [`Terms::parse`](super::Terms::parse): the syntax the schema compiler writes
+//! (see the [`deriv`](super) module documentation), with each repeated group and class read once.
+
+use std::sync::OnceLock;
+
+use regex_syntax::hir::{Class, ClassUnicode, ClassUnicodeRange, Hir, HirKind};
+
+use super::{EMPTY, NEST_LIMIT, Parsed, TermId, TermMap, Terms, UNBOUNDED, Unparsed};
+
+/// A parsed alternative.
+enum Branch {
+    Word(Vec<u8>),
+    Term(TermId),
+}
+
+/// One thing a class or an escape stands for.
+enum Atom {
+    Char(char),
+    Set(ClassUnicode),
+}
+
+/// The own parser (see the [`deriv`](super) module documentation for what it reads).
+///
+/// A regex the schema compiler writes repeats itself: each use of a `$ref`, each string body, each
+/// number is the same text again. The parser reads each distinct group `(…)` and class `[…]` once: a
+/// group or class whose text equals one read before is the same term (hash-consing would give the same
+/// id again), so its text is skipped. Candidates are found by a hash of each group's and class's text
+/// from one pass over the regex before parsing, and confirmed by comparing the texts.
+pub(super) struct Parser<'a> {
+    text: &'a str,
+    pub(super) pos: usize,
+    terms: &'a mut Terms,
+    max_bytes: usize,
+    /// Every `(` and `[` (by the pre-pass), in text order.
+    spans: Vec<Span>,
+    /// (text hash, length) of a group or class read → where it was read, its term, its nesting height.
+    pub(super) read: TermMap<(u64, u32), (u32, TermId, usize)>,
+    /// Classes written as one character or escape (`.`, `\d`) → their terms.
+    sets: TermMap<&'a str, TermId>,
+    /// The deepest group level entered so far within the group being read.
+    deepest: usize,
+}
+
+/// A group's or a class's text, as the pre-pass found it.
+#[derive(Clone, Copy, Debug)]
+struct Span {
+    open: u32,
+    /// Just past its closing `)` or `]`; 0 when none was found.
+    close: u32,
+    /// The hash of `text[open..close]` (see [`spans`]).
+    hash: u64,
+}
+
+/// Groups and classes shorter than this are parsed again (a lookup costs about as much).
+const MIN_SPAN: u32 = 8;
+
+/// A polynomial hash of text slices from one pass over the text (one multiplication a byte): with
+/// `H(i)` the Horner sum of the bytes before `i` (`H(i + 1) = H(i) × B + byte_i`, wrapping), the hash of
+/// `i..k` is `H(k) − H(i) × B^(k − i)`, the same for equal texts anywhere.
+const SPAN_BASE: u64 = 0x9E37_79B9_7F4A_7C15;
+
+/// `SPAN_BASE` to the power `n` (wrapping).
+fn span_power(mut n: u32) -> u64 {
+    let (mut power, mut base) = (1u64, SPAN_BASE);
+    while n > 0 {
+        if n & 1 == 1 {
+            power = power.wrapping_mul(base);
+        }
+        base = base.wrapping_mul(base);
+        n >>= 1;
+    }
+    power
+}
+
+/// Every group and class of `text` with the hash of its text: one pass that follows escapes and class
+/// brackets as the parser reads them (where it reads them differently, a text is only parsed again).
+fn spans(text: &str) -> Vec<Span> {
+    #[derive(Clone, Copy, PartialEq)]
+    enum Mode {
+        Plain,
+        Escape,
+        /// Just after `[` (a `^` or `]` here is not the end).
+        ClassStart,
+        /// Just after `[^`.
+        ClassNegated,
+        Class,
+        ClassEscape,
+    }
+    let mut spans = Vec::new();
+    // Open groups: (index in `spans`, the Horner sum at the open).
+    let mut groups: Vec<(usize, u64)> = Vec::new();
+    let mut class: (usize, u64) = (0, 0);
+    let mut sum = 0u64;
+    let mut mode = Mode::Plain;
+    let close = |spans: &mut Vec<Span>, (at, before): (usize, u64), sum: u64, end: usize| {
+        let span: &mut Span = &mut spans[at];
+        span.close = end as u32;
+        let len = span.close - span.open;
+        span.hash = sum.wrapping_sub(before.wrapping_mul(span_power(len)));
+    };
+    for (i, &byte) in text.as_bytes().iter().enumerate() {
+        let open = (spans.len(), sum);
+        sum = sum.wrapping_mul(SPAN_BASE).wrapping_add(u64::from(byte));
+        mode = match (mode, byte) {
+            (Mode::Plain, b'\\') => Mode::Escape,
+            (Mode::Plain, b'(') => {
+                groups.push(open);
+                spans.push(Span {
+                    open: i as u32,
+                    close: 0,
+                    hash: 0,
+                });
+                Mode::Plain
+            }
+            (Mode::Plain, b')') => {
+                if let Some(group) = groups.pop() {
+                    close(&mut spans, group, sum, i + 1);
+                }
+                Mode::Plain
+            }
+            (Mode::Plain, b'[') => {
+                class = open;
+                spans.push(Span {
+                    open: i as u32,
+                    close: 0,
+                    hash: 0,
+                });
+                Mode::ClassStart
+            }
+            (Mode::Plain | Mode::Escape, _) => Mode::Plain,
+            (Mode::ClassStart, b'^') => Mode::ClassNegated,
+            (Mode::ClassStart | Mode::ClassNegated | Mode::Class, b'\\') => Mode::ClassEscape,
+            (Mode::Class, b']') => {
+                close(&mut spans, class, sum, i + 1);
+                Mode::Plain
+            }
+            (_, _) => Mode::Class,
+        };
+    }
+    spans
+}
+
+impl<'a> Parser<'a> {
+    pub(super) fn new(text: &'a str, terms: &'a mut Terms, max_bytes: usize) -> Parser<'a> {
+        Parser {
+            text,
+            pos: 0,
+            terms,
+            max_bytes,
+            spans: spans(text),
+            read: TermMap::default(),
+            sets: TermMap::default(),
+            deepest: 0,
+        }
+    }
+
+    /// The term of the group or class opening at `open`, when the same text was read before (and its
+    /// groups fit under the nesting limit from `depth`): the parser then stands past it.
+    fn known(&mut self, open: usize, depth: usize) -> Option<TermId> {
+        let at = self
+            .spans
+            .binary_search_by_key(&(open as u32), |span| span.open)
+            .ok()?;
+        let span = self.spans[at];
+        let len = span.close.checked_sub(span.open)?;
+        if len < MIN_SPAN {
+            return None;
+        }
+        let &(start, term, height) = self.read.get(&(span.hash, len))?;
+        let (start, len) = (start as usize, len as usize);
+        if depth + height >= NEST_LIMIT
+            || self.text.as_bytes()[start..start + len] != self.text.as_bytes()[open..open + len]
+        {
+            return None;
+        }
+        self.pos = span.close as usize;
+        self.deepest = self.deepest.max(depth + height);
+        Some(term)
+    }
+
+    /// Records `term` as the reading of the group or class from `open` to here.
+    fn remember(&mut self, open: usize, term: TermId, height: usize) {
+        let Ok(at) = self
+            .spans
+            .binary_search_by_key(&(open as u32), |span| span.open)
+        else {
+            return;
+        };
+        let span = self.spans[at];
+        let len = span.close.wrapping_sub(span.open);
+        if span.close as usize == self.pos && len >= MIN_SPAN {
+            self.read
+                .entry((span.hash, len))
+                .or_insert((span.open, term, height));
+        }
+    }
+
+    /// The term of the class written `text` (one character or escape), built the first time.
+    fn set_once(&mut self, text: &'a str, build: impl FnOnce(&mut Terms) -> TermId) -> TermId {
+        if let Some(&term) = self.sets.get(text) {
+            return term;
+        }
+        let term = build(self.terms);
+        self.sets.insert(text, term);
+        term
+    }
+
+    #[inline]
+    fn peek(&self) -> Option<char> {
+        self.text[self.pos..].chars().next()
+    }
+
+    #[inline]
+    fn peek_byte(&self, ahead: usize) -> Option<u8> {
+        self.text.as_bytes().get(self.pos + ahead).copied()
+    }
+
+    #[inline]
+    fn bump(&mut self) -> Option<char> {
+        let c = self.peek()?;
+        self.pos += c.len_utf8();
+        Some(c)
+    }
+
+    pub(super) fn alternation(&mut self, depth: usize) -> Parsed<TermId> {
+        let mut branches = Vec::new();
+        let mut words = Vec::new();
+        loop {
+            match self.sequence(depth)? {
+                Branch::Word(word) => words.push(word),
+                Branch::Term(term) => branches.push(term),
+            }
+            if self.peek_byte(0) != Some(b'|') {
+                break;
+            }
+            self.pos += 1;
+        }
+        let term = self.terms.alt_with_words(branches, words);
+        if self.terms.memory_bytes() > self.max_bytes {
+            return Err(Unparsed::TooBig);
+        }
+        Ok(term)
+    }
+
+    /// One branch of an alternation: a literal (kept as bytes, so that many of them become one trie)
+    /// or a term.
+    fn sequence(&mut self, depth: usize) -> Parsed<Branch> {
+        let mut run: Vec<u8> = Vec::new();
+        let mut utf8 = [0u8; 4];
+        // The common case of an `enum` alternative: literal characters only.
+        loop {
+            let at = self.pos;
+            match self.peek_byte(0) {
+                None | Some(b'|' | b')') => return Ok(Branch::Word(run)),
+                // Not a literal; a group is parsed once, below.
+                Some(b'(' | b'[' | b'.') => break,
+                _ => {}
+            }
+            match self.atom(depth)? {
+                Ok(c) if !matches!(self.peek_byte(0), Some(b'*' | b'+' | b'?' | b'{')) => {
+                    run.extend_from_slice(c.encode_utf8(&mut utf8).as_bytes());
+                }
+                _ => {
+                    self.pos = at;
+                    break;
+                }
+            }
+        }
+        let mut term = self.terms_sequence(depth)?;
+        if !run.is_empty() {
+            let head = self.terms.literal(&run);
+            term = self.terms.concat(head, term);
+        }
+        Ok(Branch::Term(term))
+    }
+
+    /// The rest of a sequence as a term.
+    fn terms_sequence(&mut self, depth: usize) -> Parsed<TermId> {
+        if self.terms.memory_bytes() > self.max_bytes {
+            return Err(Unparsed::TooBig);
+        }
+        let mut items: Vec<TermId> = Vec::new();
+        let mut run: Vec<u8> = Vec::new();
+        let mut utf8 = [0u8; 4];
+        while let Some(byte) = self.peek_byte(0) {
+            if byte == b'|' || byte == b')' {
+                break;
+            }
+            let atom = self.atom(depth)?;
+            let quantifier = self.quantifier()?;
+            match (atom, quantifier) {
+                (Ok(c), None) => run.extend_from_slice(c.encode_utf8(&mut utf8).as_bytes()),
+                (atom, quantifier) => {
+                    if !run.is_empty() {
+                        items.push(self.terms.literal(&run));
+                        run.clear();
+                    }
+                    let term = match atom {
+                        Ok(c) => self.terms.literal(c.encode_utf8(&mut utf8).as_bytes()),
+                        Err(term) => term,
+                    };
+                    items.push(match quantifier {
+                        Some((min, max)) => self.terms.repeat(term, min, max),
+                        None => term,
+                    });
+                }
+            }
+        }
+        if !run.is_empty() {
+            items.push(self.terms.literal(&run));
+        }
+        let mut acc = EMPTY;
+        for &item in items.iter().rev() {
+            acc = self.terms.concat(item, acc);
+        }
+        Ok(acc)
+    }
+
+    /// One atom: a literal character (`Ok`, so that runs become one literal) or a term (`Err`).
+    fn atom(&mut self, depth: usize) -> Parsed<std::result::Result<char, TermId>> {
+        let c = self.bump().ok_or(Unparsed::Syntax)?;
+        Ok(match c {
+            '(' => {
+                let open = self.pos - 1;
+                if let Some(known) = self.known(open, depth) {
+                    return Ok(Err(known));
+                }
+                if self.peek_byte(0) == Some(b'?') {
+                    if self.peek_byte(1) != Some(b':') {
+                        return Err(Unparsed::Syntax);
+                    }
+                    self.pos += 2;
+                }
+                if depth + 1 >= NEST_LIMIT {
+                    return Err(Unparsed::Syntax);
+                }
+                let outer = std::mem::replace(&mut self.deepest, depth + 1);
+                let inner = self.alternation(depth + 1)?;
+                if self.bump() != Some(')') {
+                    return Err(Unparsed::Syntax);
+                }
+                let height = self.deepest - depth;
+                self.deepest = self.deepest.max(outer);
+                self.remember(open, inner, height);
+                Err(inner)
+            }
+            '[' => {
+                let open = self.pos - 1;
+                if let Some(known) = self.known(open, depth) {
+                    return Ok(Err(known));
+                }
+                let class = self.class()?;
+                let term = self.terms.class(&class);
+                self.remember(open, term, 0);
+                Err(term)
+            }
+            '.' => Err(self.set_once(".", |terms| {
+                terms.class(&ClassUnicode::new([
+                    ClassUnicodeRange::new('\0', '\x09'),
+                    ClassUnicodeRange::new('\x0B', char::MAX),
+                ]))
+            })),
+            '\\' => {
+                let start = self.pos - 1;
+                match self.escape()? {
+                    Atom::Char(c) => Ok(c),
+                    Atom::Set(class) => {
+                        let text = &self.text[start..self.pos];
+                        Err(self.set_once(text, |terms| terms.class(&class)))
+                    }
+                }
+            }
+            '^' | '$' | '*' | '+' | '?' | '{' | '}' | ']' | ')' => return Err(Unparsed::Syntax),
+            c => Ok(c),
+        })
+    }
+
+    /// A repetition operator after an atom, if any: `(min, max)`.
+    fn quantifier(&mut self) -> Parsed<Option<(u32, u32)>> {
+        let bounds = match self.peek_byte(0) {
+            Some(b'*') => (0, UNBOUNDED),
+            Some(b'+') => (1, UNBOUNDED),
+            Some(b'?') => (0, 1),
+            Some(b'{') => {
+                self.pos += 1;
+                let min = self.number()?;
+                let max = if self.peek_byte(0) == Some(b',') {
+                    self.pos += 1;
+                    if self.peek_byte(0) == Some(b'}') {
+                        UNBOUNDED
+                    } else {
+                        self.number()?
+                    }
+                } else {
+                    min
+                };
+                if self.peek_byte(0) != Some(b'}') || max < min {
+                    return Err(Unparsed::Syntax);
+                }
+                self.pos += 1;
+                if self.peek_byte(0) == Some(b'?') {
+                    self.pos += 1;
+                }
+                return self.single((min, max));
+            }
+            _ => return Ok(None),
+        };
+        self.pos += 1;
+        if self.peek_byte(0) == Some(b'?') {
+            self.pos += 1;
+        }
+        self.single(bounds)
+    }
+
+    /// A repetition operator must not follow another one (`regex-syntax` decides what that means).
+    fn single(&self, bounds: (u32, u32)) -> Parsed<Option<(u32, u32)>> {
+        match self.peek_byte(0) {
+            Some(b'*' | b'+' | b'?' | b'{') => Err(Unparsed::Syntax),
+            _ => Ok(Some(bounds)),
+        }
+    }
+
+    fn number(&mut self) -> Parsed<u32> {
+        let start = self.pos;
+        while self.peek_byte(0).is_some_and(|b| b.is_ascii_digit()) {
+            self.pos += 1;
+        }
+        let digits = &self.text[start..self.pos];
+        if digits.is_empty() || digits.len() > 9 {
+            return Err(Unparsed::Syntax);
+        }
+        digits.parse().map_err(|_| Unparsed::Syntax)
+    }
+
+    /// After a backslash.
+    fn escape(&mut self) -> Parsed<Atom> {
+        let c = self.bump().ok_or(Unparsed::Syntax)?;
+        Ok(match c {
+            'n' => Atom::Char('\n'),
+            't' => Atom::Char('\t'),
+            'r' => Atom::Char('\r'),
+            'f' => Atom::Char('\x0C'),
+            'v' => Atom::Char('\x0B'),
+            'a' => Atom::Char('\x07'),
+            'x' => Atom::Char(self.hex()?),
+            'd' | 'D' | 's' | 'S' | 'w' | 'W' => Atom::Set(perl_class(c)),
+            c if regex_syntax::is_escapeable_character(c) => Atom::Char(c),
+            _ => return Err(Unparsed::Syntax),
+        })
+    }
+
+    /// `\xHH` or `\x{H…}`, after the `x`.
+    fn hex(&mut self) -> Parsed<char> {
+        let digits = if self.peek_byte(0) == Some(b'{') {
+            let close = self.text[self.pos..].find('}').ok_or(Unparsed::Syntax)?;
+            let digits = &self.text[self.pos + 1..self.pos + close];
+            self.pos += close + 1;
+            if digits.is_empty() || digits.len() > 8 {
+                return Err(Unparsed::Syntax);
+            }
+            digits
+        } else {
+            let digits = self
+                .text
+                .get(self.pos..self.pos + 2)
+                .ok_or(Unparsed::Syntax)?;
+            self.pos += 2;
+            digits
+        };
+        if !digits.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return Err(Unparsed::Syntax);
+        }
+        let value = u32::from_str_radix(digits, 16).map_err(|_| Unparsed::Syntax)?;
+        char::from_u32(value).ok_or(Unparsed::Syntax)
+    }
+
+    /// A bracketed class, after the `[`.
+    fn class(&mut self) -> Parsed<ClassUnicode> {
+        let negated = self.peek_byte(0) == Some(b'^');
+        if negated {
+            self.pos += 1;
+        }
+        let mut class = ClassUnicode::empty();
+        let mut first = true;
+        loop {
+            let c = self.peek().ok_or(Unparsed::Syntax)?;
+            match c {
+                // A leading `]` is a literal to `regex-syntax` (and makes a following `-` literal):
+                // it decides that form.
+                ']' if first => return Err(Unparsed::Syntax),
+                ']' => {
+                    self.pos += 1;
+                    break;
+                }
+                '[' => return Err(Unparsed::Syntax),
+                '&' | '-' | '~' if self.peek_byte(1) == Some(c as u8) => {
+                    return Err(Unparsed::Syntax);
+                }
+                _ => {}
+            }
+            first = false;
+            let start = match self.class_atom()? {
+                Atom::Set(set) => {
+                    if self.peek_byte(0) == Some(b'-') && self.peek_byte(1) != Some(b']') {
+                        return Err(Unparsed::Syntax);
+                    }
+                    class.union(&set);
+                    continue;
+                }
+                Atom::Char(c) => c,
+            };
+            if self.peek_byte(0) == Some(b'-') && self.peek_byte(1).is_some_and(|b| b != b']') {
+                self.pos += 1;
+                // `[!--]` is a class difference to `regex-syntax`, not the range `!`..`-`; a range
+                // ending in `[`, `&` or `~` may start a nested class or an operator: it decides those.
+                if matches!(self.peek_byte(0), Some(b'-' | b'[' | b'&' | b'~')) {
+                    return Err(Unparsed::Syntax);
+                }
+                let Atom::Char(end) = self.class_atom()? else {
+                    return Err(Unparsed::Syntax);
+                };
+                if end < start {
+                    return Err(Unparsed::Syntax);
+                }
+                class.push(ClassUnicodeRange::new(start, end));
+            } else {
+                class.push(ClassUnicodeRange::new(start, start));
+            }
+        }
+        if negated {
+            class.negate();
+        }
+        Ok(class)
+    }
+
+    fn class_atom(&mut self) -> Parsed<Atom> {
+        match self.bump().ok_or(Unparsed::Syntax)? {
+            '\\' => self.escape(),
+            c => Ok(Atom::Char(c)),
+        }
+    }
+}
+
+/// `\d`, `\s`, `\w` and their negations, as `regex-syntax` reads them with Unicode on (built once).
+fn perl_class(letter: char) -> ClassUnicode {
+    static CLASSES: [OnceLock<ClassUnicode>; 6] = [const { OnceLock::new() }; 6];
+    let at = "dDsSwW".find(letter).expect("a Perl class letter");
+    CLASSES[at]
+        .get_or_init(|| {
+            let text = format!("\\{letter}");
+            match regex_syntax::parse(&text).map(Hir::into_kind) {
+                Ok(HirKind::Class(Class::Unicode(class))) => class,
+                other => unreachable!("`{text}` is a Unicode class: {other:?}"),
+            }
+        })
+        .clone()
+}
