@@ -412,7 +412,11 @@ mod avx2 {
             match format {
                 Format::Q4_1 => columns4_of::<Q4_1>(weights, row_bytes, acts, row),
                 Format::Q5_0 => columns4_of::<Q5_0>(weights, row_bytes, acts, row),
-                Format::Q8_0 => columns4_of::<Q8_0>(weights, row_bytes, acts, row),
+                // One row after the other: the output layers (Gemma 3's 262,144 rows) stream their
+                // weights, and one row at a time reads them in order.
+                Format::Q8_0 => std::array::from_fn(|c| {
+                    q8_0_row(weights.wrapping_add(c * row_bytes), acts, row)
+                }),
             }
         }
     }
@@ -420,9 +424,8 @@ mod avx2 {
     /// [`Format`] as a constant, so that each format's loop is compiled on its own.
     const Q4_1: u8 = 0;
     const Q5_0: u8 = 1;
-    const Q8_0: u8 = 2;
 
-    /// [`columns4`] for one format, from the first block of the first of the four weight rows.
+    /// [`columns4`] for Q4_1 or Q5_0, from the first block of the first of the four weight rows.
     ///
     /// # Safety
     /// As [`columns4`], with `weights` at row `col`.
@@ -434,11 +437,7 @@ mod avx2 {
         acts: &Activations,
         row: usize,
     ) -> [f32; COLUMNS] {
-        let bb = match F {
-            Q4_1 => 20,
-            Q5_0 => 22,
-            _ => 34,
-        };
+        let bb = if F == Q4_1 { 20 } else { 22 };
         // Pointers advanced with `wrapping_add` and no checked arithmetic in the loop: the tests run this
         // crate optimised but with debug assertions, which would otherwise check every step.
         let first = row * acts.blocks;
@@ -484,8 +483,8 @@ mod avx2 {
                 _mm256_setzero_si256()
             };
             let dot = |p: *const u8| -> __m256i {
-                // Each lane: the exact dot product of four elements (pairs fit in i16: weights are at
-                // most 31 unsigned, or |w| <= 128 against |y| <= 127).
+                // Each lane: the exact dot product of four elements (pairs fit in i16: the weights are
+                // at most 31, unsigned, against |y| <= 127).
                 match F {
                     Q4_1 => unsafe {
                         _mm256_madd_epi16(
@@ -493,7 +492,7 @@ mod avx2 {
                             ones16,
                         )
                     },
-                    Q5_0 => unsafe {
+                    _ => unsafe {
                         let w = _mm256_or_si256(
                             nibbles(p.wrapping_add(6)),
                             fifth_bits(p.wrapping_add(2)),
@@ -502,12 +501,6 @@ mod avx2 {
                             _mm256_madd_epi16(_mm256_maddubs_epi16(w, y), ones16),
                             offset16,
                         )
-                    },
-                    _ => unsafe {
-                        let w = _mm256_lddqu_si256(p.wrapping_add(2).cast());
-                        let products =
-                            _mm256_maddubs_epi16(_mm256_sign_epi8(w, w), _mm256_sign_epi8(y, w));
-                        _mm256_madd_epi16(products, ones16)
                     },
                 }
             };
@@ -536,6 +529,38 @@ mod avx2 {
             }
         }
         out
+    }
+
+    /// One Q8_0 output (weight row `weights`) for activation row `row`, in the same arithmetic as
+    /// [`columns4_of`].
+    ///
+    /// # Safety
+    /// As [`columns4`], with `weights` at the row.
+    #[inline]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn q8_0_row(weights: *const u8, acts: &Activations, row: usize) -> f32 {
+        let first = row * acts.blocks;
+        let mut ys = acts.qs.as_ptr().wrapping_add(first * BLOCK);
+        let mut dys = acts.d.as_ptr().wrapping_add(first);
+        let mut block = weights;
+        let ones16 = _mm256_set1_epi16(1);
+        let mut acc = _mm256_setzero_ps();
+        for _ in 0..acts.blocks {
+            // SAFETY: the block and the activation block exist (asserted by `columns4`).
+            unsafe {
+                let y = _mm256_lddqu_si256(ys.cast());
+                let w = _mm256_lddqu_si256(block.wrapping_add(2).cast());
+                let dw = _mm_cvtph_ps(_mm_lddqu_si128(block.cast()));
+                let scale = _mm256_broadcastss_ps(_mm_mul_ss(dw, _mm_load_ss(dys)));
+                let products = _mm256_maddubs_epi16(_mm256_sign_epi8(w, w), _mm256_sign_epi8(y, w));
+                let dot = _mm256_madd_epi16(products, ones16);
+                acc = _mm256_fmadd_ps(scale, _mm256_cvtepi32_ps(dot), acc);
+            }
+            block = block.wrapping_add(34);
+            ys = ys.wrapping_add(BLOCK);
+            dys = dys.wrapping_add(1);
+        }
+        unsafe { hsum(acc) }
     }
 
     /// [`super::Activations::quantize`]'s block loop with AVX2 available (the rounding compiles to one
