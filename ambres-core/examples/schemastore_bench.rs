@@ -76,6 +76,24 @@ fn format_ms(d: Duration) -> String {
     }
 }
 
+/// p50, p90, p99 and the largest of `values` (milliseconds), nearest rank; 0 for none.
+fn quantiles_ms(mut values: Vec<f64>) -> String {
+    values.sort_by(f64::total_cmp);
+    let q = |q: f64| {
+        values
+            .get(((q / 100.0) * values.len().saturating_sub(1) as f64).round() as usize)
+            .copied()
+            .unwrap_or(0.0)
+    };
+    format!(
+        "p50 {:.2} ms p90 {:.2} ms p99 {:.2} ms max {:.2} ms",
+        q(50.0),
+        q(90.0),
+        q(99.0),
+        q(100.0)
+    )
+}
+
 fn main() -> BoxResult<()> {
     let args: Vec<String> = std::env::args().collect();
     let stride = args
@@ -253,22 +271,7 @@ fn main() -> BoxResult<()> {
         percentile(&regex_times, 100.0),
         regex_times.len()
     );
-    let phase = |pick: fn(&(f64, f64)) -> f64| {
-        let mut v: Vec<f64> = phases.iter().map(pick).collect();
-        v.sort_by(f64::total_cmp);
-        let q = |q: f64| {
-            v.get(((q / 100.0) * v.len().saturating_sub(1) as f64).round() as usize)
-                .copied()
-                .unwrap_or(0.0)
-        };
-        format!(
-            "p50 {:.2} ms p90 {:.2} ms p99 {:.2} ms max {:.2} ms",
-            q(50.0),
-            q(90.0),
-            q(99.0),
-            q(100.0)
-        )
-    };
+    let phase = |pick: fn(&(f64, f64)) -> f64| quantiles_ms(phases.iter().map(pick).collect());
     println!(
         "ambres regex → NFA/DFA (part of the first mask): {}",
         phase(|p| p.0)
@@ -383,21 +386,7 @@ fn first_masks(
         ));
     }
     let ms = |d: Duration| d.as_secs_f64() * 1000.0;
-    let quantiles = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        let q = |q: f64| {
-            v.get(((q / 100.0) * v.len().saturating_sub(1) as f64).round() as usize)
-                .copied()
-                .unwrap_or(0.0)
-        };
-        format!(
-            "p50 {:.2} p90 {:.2} p99 {:.2} max {:.2} ms",
-            q(50.0),
-            q(90.0),
-            q(99.0),
-            q(100.0)
-        )
-    };
+    let quantiles = quantiles_ms;
     println!("{} schemas compiled (one in {stride})", rows.len());
     println!(
         "first mask: {}",

@@ -19,7 +19,9 @@
 //! term's (exact, computed from its parts).
 //!
 //! Bounds: a lazy automaton holds at most `max_dfa_states` states and `max_dfa_bytes` of table and sets
-//! (for derivatives: the terms built after the start, which `max_nfa_bytes` bounds);
+//! (for derivatives: the terms built after the start, which `max_nfa_bytes` bounds). The table is checked
+//! by the capacity its growth allocates; the per-state vectors and the state map are checked as they are
+//! before the new state is pushed, so they may pass the limit by one growth step (a few bytes per state);
 //! a transition past them is [`DEAD`] with the limit recorded ([`Automaton::take_failure`]), so that the
 //! caller reports [`Error::LimitExceeded`] instead of using a partial result.
 

@@ -143,7 +143,30 @@ fn rms_norm_row(x: &[f32], w: &[f32], eps: f32, dst: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::tests::scaled_values as values;
     use candle_core::Device;
+
+    /// Computes `out` in ggml's context `ctx` on one thread, frees the context and returns `out`'s first
+    /// `len` values.
+    ///
+    /// # Safety
+    /// `ctx` is a live context made by `ggml_init` that holds `out` with at least `len` f32 values.
+    unsafe fn compute(
+        ctx: *mut llama_cpp_sys_2::ggml_context,
+        out: *mut llama_cpp_sys_2::ggml_tensor,
+        len: usize,
+    ) -> Vec<f32> {
+        use llama_cpp_sys_2 as sys;
+        // SAFETY: the caller's contract; the values are copied out before the context is freed.
+        unsafe {
+            let graph = sys::ggml_new_graph(ctx);
+            sys::ggml_build_forward_expand(graph, out);
+            sys::ggml_graph_compute_with_ctx(ctx, graph, 1);
+            let values = std::slice::from_raw_parts(sys::ggml_get_data_f32(out), len).to_vec();
+            sys::ggml_free(ctx);
+            values
+        }
+    }
 
     /// ggml's `rms_norm` followed by `mul` (llama.cpp's norm), computed by ggml (linked in through
     /// llama.cpp) on one CPU thread: `rows` rows of `x`.
@@ -165,26 +188,8 @@ mod tests {
             std::ptr::copy_nonoverlapping(x.as_ptr(), sys::ggml_get_data_f32(a), x.len());
             std::ptr::copy_nonoverlapping(w.as_ptr(), sys::ggml_get_data_f32(b), width);
             let out = sys::ggml_mul(ctx, sys::ggml_rms_norm(ctx, a, eps), b);
-            let graph = sys::ggml_new_graph(ctx);
-            sys::ggml_build_forward_expand(graph, out);
-            sys::ggml_graph_compute_with_ctx(ctx, graph, 1);
-            let values = std::slice::from_raw_parts(sys::ggml_get_data_f32(out), x.len()).to_vec();
-            sys::ggml_free(ctx);
-            values
+            compute(ctx, out, x.len())
         }
-    }
-
-    /// Seeded values in about [-scale, scale].
-    fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
-        let mut state = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
-        (0..n)
-            .map(|_| {
-                state = state
-                    .wrapping_mul(6_364_136_223_846_793_005)
-                    .wrapping_add(1_442_695_040_888_963_407);
-                ((state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
-            })
-            .collect()
     }
 
     #[test]
@@ -275,12 +280,7 @@ mod tests {
                 32.0,
                 1.0,
             );
-            let graph = sys::ggml_new_graph(ctx);
-            sys::ggml_build_forward_expand(graph, out);
-            sys::ggml_graph_compute_with_ctx(ctx, graph, 1);
-            let values = std::slice::from_raw_parts(sys::ggml_get_data_f32(out), x.len()).to_vec();
-            sys::ggml_free(ctx);
-            values
+            compute(ctx, out, x.len())
         }
     }
 

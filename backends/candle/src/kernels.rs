@@ -581,18 +581,23 @@ mod avx2 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// Seeded values in about [-2, 2] (a small linear congruential generator).
-    fn values(n: usize, seed: u64) -> Vec<f32> {
+    pub(crate) fn values(n: usize, seed: u64) -> Vec<f32> {
+        scaled_values(n, seed, 2.0)
+    }
+
+    /// Seeded values in about [-scale, scale].
+    pub(crate) fn scaled_values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
         let mut state = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
         (0..n)
             .map(|_| {
                 state = state
                     .wrapping_mul(6_364_136_223_846_793_005)
                     .wrapping_add(1_442_695_040_888_963_407);
-                ((state >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
+                ((state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
             })
             .collect()
     }
@@ -742,10 +747,19 @@ mod tests {
 
     #[test]
     fn products_and_activations_equal_ggmls_bit_for_bit() {
-        if !simd_available() || !Ggml::follows_avx2() {
-            eprintln!("skipped: this CPU or this llama.cpp build has no AVX2, FMA and F16C");
+        if !simd_available() {
+            // Our products run the scalar reference here (tested on its own below), and ggml's
+            // AVX2 functions cannot run on this CPU either.
+            eprintln!("skipped: this CPU has no AVX2, FMA and F16C");
             return;
         }
+        // The CPU runs our AVX2 products: a llama.cpp build without them would compare nothing, which
+        // must not pass as a comparison.
+        assert!(
+            Ggml::follows_avx2(),
+            "this CPU has AVX2, FMA and F16C but the linked llama.cpp build does not use them: \
+             build llama.cpp for this CPU (GGML_NATIVE) to compare the products with ggml's"
+        );
         for dtype in [GgmlDType::Q4_1, GgmlDType::Q5_0, GgmlDType::Q8_0] {
             for (outputs, inputs, rows) in SHAPES {
                 compare_with_ggml(dtype, outputs, inputs, rows);
