@@ -24,6 +24,7 @@ use ambres_core::Error;
 use candle_core::quantized::{QMatMul, gguf_file};
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 
+use crate::gguf::{Hyperparameters, embeddings_and_output};
 use crate::kernels::QLinear;
 use crate::kv_cache::{KvCache, check_positions};
 
@@ -140,28 +141,16 @@ impl Gemma3 {
         max_positions: usize,
         device: &Device,
     ) -> Result<Self> {
-        let key = |name: &str| {
-            content
-                .metadata
-                .get(&format!("gemma3.{name}"))
-                .ok_or_else(|| {
-                    candle_core::Error::Msg(format!("no `gemma3.{name}` in the metadata"))
-                })
-        };
-        let heads = key("attention.head_count")?.to_u32()? as usize;
-        let kv_heads = key("attention.head_count_kv")?.to_u32()? as usize;
-        let blocks = key("block_count")?.to_u32()? as usize;
-        let width = key("embedding_length")?.to_u32()? as usize;
-        let head_dim = key("attention.key_length")?.to_u32()? as usize;
-        let eps = f64::from(key("attention.layer_norm_rms_epsilon")?.to_f32()?);
-        let window = key("attention.sliding_window")?.to_u32()? as usize;
+        let key = Hyperparameters::new(content, "gemma3");
+        let heads = key.usize("attention.head_count")?;
+        let kv_heads = key.usize("attention.head_count_kv")?;
+        let blocks = key.usize("block_count")?;
+        let width = key.usize("embedding_length")?;
+        let head_dim = key.usize("attention.key_length")?;
+        let eps = f64::from(key.f32("attention.layer_norm_rms_epsilon")?);
+        let window = key.usize("attention.sliding_window")?;
         // Absent: Gemma 3's global base; present, it must be a number.
-        let global_base = match content.metadata.get("gemma3.rope.freq_base") {
-            None => DEFAULT_GLOBAL_ROPE_BASE,
-            Some(v) => v
-                .to_f32()
-                .map_err(|e| candle_core::Error::Msg(format!("`gemma3.rope.freq_base`: {e}")))?,
-        };
+        let global_base = key.f32_or("rope.freq_base", DEFAULT_GLOBAL_ROPE_BASE)?;
         if blocks == 0 {
             candle_core::bail!("`gemma3.block_count` is 0: the model has no layers");
         }
@@ -182,16 +171,8 @@ impl Gemma3 {
         let tensor = |name: &str, reader: &mut R| content.tensor(reader, name, device);
         let global = Rotary::new(head_dim, global_base, max_positions, device)?;
         let local = Rotary::new(head_dim, LOCAL_ROPE_BASE, max_positions, device)?;
-        let table = std::sync::Arc::new(tensor("token_embd.weight", reader)?);
-        let embeddings = QMatMul::from_arc(table.clone())?;
+        let (embeddings, output) = embeddings_and_output(content, reader, device)?;
         let norm = RmsNorm::from_qtensor(tensor("output_norm.weight", reader)?, eps)?;
-        // Tied only when the file has no `output.weight` (the same quantized tensor, shared, not copied);
-        // one that is there but unreadable is an error.
-        let output = if content.tensor_infos.contains_key("output.weight") {
-            QLinear::from_qtensor(tensor("output.weight", reader)?)?
-        } else {
-            QLinear::from_arc(table)?
-        };
         let mut layers = Vec::with_capacity(blocks);
         for i in 0..blocks {
             let mut get = |name: &str| tensor(&format!("blk.{i}.{name}.weight"), reader);

@@ -15,6 +15,70 @@ use ambres_core::Error;
 use candle_core::quantized::gguf_file::{Content, Value};
 use serde_json::{Map, Value as Json, json};
 
+/// One architecture's hyper-parameters in a GGUF's metadata (`{architecture}.{name}`), as the model modules
+/// read them: a required key that is missing is an error naming it.
+pub(crate) struct Hyperparameters<'a> {
+    content: &'a Content,
+    architecture: &'a str,
+}
+
+impl<'a> Hyperparameters<'a> {
+    pub(crate) fn new(content: &'a Content, architecture: &'a str) -> Self {
+        Hyperparameters {
+            content,
+            architecture,
+        }
+    }
+
+    fn value(&self, name: &str) -> candle_core::Result<&'a Value> {
+        let key = format!("{}.{name}", self.architecture);
+        self.content
+            .metadata
+            .get(&key)
+            .ok_or_else(|| candle_core::Error::Msg(format!("no `{key}` in the metadata")))
+    }
+
+    /// A required unsigned integer.
+    pub(crate) fn usize(&self, name: &str) -> candle_core::Result<usize> {
+        Ok(self.value(name)?.to_u32()? as usize)
+    }
+
+    /// A required float.
+    pub(crate) fn f32(&self, name: &str) -> candle_core::Result<f32> {
+        self.value(name)?.to_f32()
+    }
+
+    /// An optional float: `default` when absent; present, it must be a float.
+    pub(crate) fn f32_or(&self, name: &str, default: f32) -> candle_core::Result<f32> {
+        let key = format!("{}.{name}", self.architecture);
+        match self.content.metadata.get(&key) {
+            None => Ok(default),
+            Some(v) => v
+                .to_f32()
+                .map_err(|e| candle_core::Error::Msg(format!("`{key}`: {e}"))),
+        }
+    }
+}
+
+/// The token embedding table and the output layer of a GGUF model: `output.weight` when the file has one (one
+/// that is there but unreadable is an error), else the embedding table itself (tied: the same quantized
+/// tensor, shared, not copied).
+pub(crate) fn embeddings_and_output<R: std::io::Read + std::io::Seek>(
+    content: &Content,
+    reader: &mut R,
+    device: &candle_core::Device,
+) -> candle_core::Result<(candle_core::quantized::QMatMul, crate::kernels::QLinear)> {
+    use crate::kernels::QLinear;
+    let table = std::sync::Arc::new(content.tensor(reader, "token_embd.weight", device)?);
+    let embeddings = candle_core::quantized::QMatMul::from_arc(table.clone())?;
+    let output = if content.tensor_infos.contains_key("output.weight") {
+        QLinear::from_qtensor(content.tensor(reader, "output.weight", device)?)?
+    } else {
+        QLinear::from_arc(table)?
+    };
+    Ok((embeddings, output))
+}
+
 /// A GGUF file whose header and metadata have been read (tensors not yet).
 pub(crate) struct GgufFile<R = BufReader<File>> {
     pub(crate) path: PathBuf,

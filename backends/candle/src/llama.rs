@@ -17,6 +17,7 @@ use crate::ggml_ops::RmsNorm;
 use candle_core::quantized::{QMatMul, gguf_file};
 use candle_core::{Device, IndexOp, Module, Result, Tensor};
 
+use crate::gguf::{Hyperparameters, embeddings_and_output};
 use crate::kernels::QLinear;
 use crate::kv_cache::{KvCache, check_positions};
 
@@ -72,26 +73,14 @@ impl Llama {
         max_positions: usize,
         device: &Device,
     ) -> Result<Self> {
-        let key = |name: &str| {
-            content
-                .metadata
-                .get(&format!("llama.{name}"))
-                .ok_or_else(|| {
-                    candle_core::Error::Msg(format!("no `llama.{name}` in the metadata"))
-                })
-        };
-        let heads = key("attention.head_count")?.to_u32()? as usize;
-        let kv_heads = key("attention.head_count_kv")?.to_u32()? as usize;
-        let blocks = key("block_count")?.to_u32()? as usize;
-        let width = key("embedding_length")?.to_u32()? as usize;
-        let rope_dim = key("rope.dimension_count")?.to_u32()? as usize;
-        let eps = f64::from(key("attention.layer_norm_rms_epsilon")?.to_f32()?);
-        let base = match content.metadata.get("llama.rope.freq_base") {
-            None => DEFAULT_ROPE_BASE,
-            Some(v) => v
-                .to_f32()
-                .map_err(|e| candle_core::Error::Msg(format!("`llama.rope.freq_base`: {e}")))?,
-        };
+        let key = Hyperparameters::new(content, "llama");
+        let heads = key.usize("attention.head_count")?;
+        let kv_heads = key.usize("attention.head_count_kv")?;
+        let blocks = key.usize("block_count")?;
+        let width = key.usize("embedding_length")?;
+        let rope_dim = key.usize("rope.dimension_count")?;
+        let eps = f64::from(key.f32("attention.layer_norm_rms_epsilon")?);
+        let base = key.f32_or("rope.freq_base", DEFAULT_ROPE_BASE)?;
         if blocks == 0 {
             candle_core::bail!("`llama.block_count` is 0: the model has no layers");
         }
@@ -110,14 +99,7 @@ impl Llama {
         let head_dim = width / heads;
         let (cos, sin) = rotary_tables(rope_dim, base, max_positions, device)?;
         let tensor = |name: &str, reader: &mut R| content.tensor(reader, name, device);
-        let table = std::sync::Arc::new(tensor("token_embd.weight", reader)?);
-        let embeddings = QMatMul::from_arc(table.clone())?;
-        // Tied only when the file has no `output.weight` (the table shared, not copied).
-        let output = if content.tensor_infos.contains_key("output.weight") {
-            QLinear::from_qtensor(tensor("output.weight", reader)?)?
-        } else {
-            QLinear::from_arc(table)?
-        };
+        let (embeddings, output) = embeddings_and_output(content, reader, device)?;
         let norm = RmsNorm::from_qtensor(tensor("output_norm.weight", reader)?, eps)?;
         let mut layers = Vec::with_capacity(blocks);
         for i in 0..blocks {
