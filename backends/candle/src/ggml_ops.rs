@@ -143,7 +143,7 @@ fn rms_norm_row(x: &[f32], w: &[f32], eps: f32, dst: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::tests::scaled_values as values;
+    use crate::test_util::scaled_values as values;
     use candle_core::Device;
 
     /// Computes `out` in ggml's context `ctx` on one thread, frees the context and returns `out`'s first

@@ -581,25 +581,12 @@ mod avx2 {
 }
 
 #[cfg(test)]
-pub(crate) mod tests {
+mod tests {
     use super::*;
 
     /// Seeded values in about [-2, 2] (a small linear congruential generator).
-    pub(crate) fn values(n: usize, seed: u64) -> Vec<f32> {
-        scaled_values(n, seed, 2.0)
-    }
-
-    /// Seeded values in about [-scale, scale].
-    pub(crate) fn scaled_values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
-        let mut state = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
-        (0..n)
-            .map(|_| {
-                state = state
-                    .wrapping_mul(6_364_136_223_846_793_005)
-                    .wrapping_add(1_442_695_040_888_963_407);
-                ((state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
-            })
-            .collect()
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        crate::test_util::scaled_values(n, seed, 2.0)
     }
 
     /// Activations with the edge cases of the 8-bit rounding: a zero block, a block of one large value,

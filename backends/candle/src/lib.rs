@@ -76,6 +76,8 @@ mod qwen_vl;
 mod runtime;
 mod sam;
 mod session;
+#[cfg(test)]
+mod test_util;
 mod text;
 
 pub use candle_core::Device;

@@ -299,12 +299,14 @@ mod tests {
     #[test]
     fn grouped_attention_equals_attention_over_repeated_heads() {
         let device = Device::Cpu;
-        let seeded = |shape: (usize, usize, usize, usize), seed: u32| {
+        let seeded = |shape: (usize, usize, usize, usize), seed: u64| {
             let n = shape.0 * shape.1 * shape.2 * shape.3;
-            let values: Vec<f32> = (0..n as u32)
-                .map(|i| ((i * 7919 + seed * 104_729) % 1000) as f32 / 500.0 - 1.0)
-                .collect();
-            Tensor::from_vec(values, shape, &device).unwrap()
+            Tensor::from_vec(
+                crate::test_util::scaled_values(n, seed, 1.0),
+                shape,
+                &device,
+            )
+            .unwrap()
         };
         // 6 query heads over 2 key/value heads, 3 queries, 5 keys read from a wider buffer (as the cache's
         // view is).
@@ -315,17 +317,7 @@ mod tests {
         let expected = (q.matmul(&repeated(&k).t().unwrap()).unwrap() / 2.0).unwrap();
         let scores = grouped_scores(&q, &k, 2).unwrap();
         assert_eq!(scores.dims(), [1, 6, 3, 5]);
-        let close = |a: &Tensor, b: &Tensor| {
-            let d = (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap();
-            d.to_scalar::<f32>().unwrap()
-        };
+        let close = crate::test_util::largest_difference;
         assert!(close(&scores, &expected) < 1e-6);
         let weights = candle_nn::ops::softmax_last_dim(&scores).unwrap();
         let expected = weights.matmul(&repeated(&v).contiguous().unwrap()).unwrap();

@@ -713,16 +713,7 @@ mod tests {
             theirs.dims(),
             "two points and the padding point"
         );
-        let diff = (ours - theirs)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::test_util::largest_difference(&ours, &theirs);
         assert!(diff < 1e-5, "{diff}");
         // A box: its two corners, no padding point.
         let boxed = s
