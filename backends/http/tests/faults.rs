@@ -449,10 +449,7 @@ async fn the_api_key_is_sent_but_never_shown() {
         .with_api_key(ApiKey::new(KEY))
         .build()
         .unwrap();
-    let err = {
-        let _guard = tracing::subscriber::set_default(logs.subscriber());
-        bounded(vlm.chat(turn1())).await.unwrap_err()
-    };
+    let err = bounded(vlm.chat(turn1())).await.unwrap_err();
     let received = server.received();
     assert_eq!(
         received[0].headers.get("authorization").map(String::as_str),
@@ -475,10 +472,7 @@ async fn the_api_key_is_sent_but_never_shown() {
         .with_api_key(ApiKey::new(KEY))
         .build()
         .unwrap();
-    let err = {
-        let _guard = tracing::subscriber::set_default(logs.subscriber());
-        bounded(vlm.chat(turn1())).await.unwrap_err()
-    };
+    let err = bounded(vlm.chat(turn1())).await.unwrap_err();
     let all = format!("{err} {err:?} {}", logs.text());
     assert!(all.contains("retrying"), "retries are logged: {all}");
     assert!(!all.contains(KEY), "the key leaked: {all}");
@@ -527,28 +521,27 @@ async fn logprobs_are_mapped_to_steps() {
     assert!(err.to_string().contains("with_logprobs"), "{err}");
 }
 
-/// A tracing subscriber writing into a shared buffer.
-#[derive(Clone, Default)]
-struct LogBuffer(Arc<std::sync::Mutex<Vec<u8>>>);
+/// What the one process-wide subscriber wrote on this thread.
+///
+/// A scoped subscriber (`tracing::subscriber::set_default`) is not enough
+/// here: tracing caches each call site's interest process-wide, and a test
+/// on another thread that reaches the retry warning first, while no scoped
+/// subscriber is registered, can leave it cached as "never" (CI saw the
+/// warning missing once). A global subscriber, installed once, makes every
+/// call site always interesting; writing into a per-thread buffer keeps the
+/// tests apart, since each `#[tokio::test]` runs its futures, and the
+/// connection tasks they spawn, on its own thread.
+struct LogBuffer;
 
-impl LogBuffer {
-    fn subscriber(&self) -> impl tracing::Subscriber + Send + Sync {
-        let buffer = self.clone();
-        tracing_subscriber::fmt()
-            .with_max_level(tracing::Level::TRACE)
-            .with_ansi(false)
-            .with_writer(move || buffer.clone())
-            .finish()
-    }
-
-    fn text(&self) -> String {
-        String::from_utf8_lossy(&self.0.lock().unwrap()).into_owned()
-    }
+thread_local! {
+    static LOGS: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-impl std::io::Write for LogBuffer {
+struct ThreadWriter;
+
+impl std::io::Write for ThreadWriter {
     fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
-        self.0.lock().unwrap().extend_from_slice(bytes);
+        LOGS.with(|logs| logs.borrow_mut().extend_from_slice(bytes));
         Ok(bytes.len())
     }
     fn flush(&mut self) -> std::io::Result<()> {
@@ -556,6 +549,24 @@ impl std::io::Write for LogBuffer {
     }
 }
 
+impl LogBuffer {
+    fn text(&self) -> String {
+        LOGS.with(|logs| String::from_utf8_lossy(&logs.borrow()).into_owned())
+    }
+}
+
+/// Installs the global subscriber (once) and empties this thread's buffer.
 fn capture_logs() -> LogBuffer {
-    LogBuffer::default()
+    static INSTALLED: std::sync::OnceLock<()> = std::sync::OnceLock::new();
+    INSTALLED.get_or_init(|| {
+        let subscriber = tracing_subscriber::fmt()
+            .with_max_level(tracing::Level::TRACE)
+            .with_ansi(false)
+            .with_writer(|| ThreadWriter)
+            .finish();
+        tracing::subscriber::set_global_default(subscriber)
+            .expect("no other global subscriber in this test binary");
+    });
+    LOGS.with(|logs| logs.borrow_mut().clear());
+    LogBuffer
 }
