@@ -65,6 +65,7 @@ mod folder;
 mod gemma3;
 mod ggml_ops;
 mod gguf;
+mod image_session;
 mod imageops;
 mod kernels;
 mod kv_cache;

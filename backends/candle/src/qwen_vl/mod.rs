@@ -26,6 +26,7 @@ use tokenizers::Tokenizer;
 use crate::folder::{
     FolderJson, FolderSettings, FolderTokenizer, Weights, folder_builder_setters, load_error,
 };
+use crate::image_session::ImageModel;
 use crate::runtime::{Snapshots, candle_error};
 use config::QwenVlConfig;
 use preprocess::Preprocess;
