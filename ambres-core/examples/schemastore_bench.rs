@@ -10,7 +10,7 @@
 //!
 //! Run: `cargo run --release -p ambres-bench --example schemastore_bench` (`-- --stride N` for one schema
 //! in N, `-- --blow-ups` for the blow-ups alone, `-- --refusals` for schema → regex alone with each refusal's error, `-- --first-masks` for the time to
-//! first mask alone, by phase, with the slowest schemas, `-- --first-masks --only NAME` for one schema). Needs `bash scripts/fixtures.sh` (tokenizer, converted instances) and the corpus at
+//! first mask alone, by phase, with the slowest schemas, `-- --first-masks --only NAME` for one schema, `-- --first-masks --band 40 60 --repeat 20` to build the schemas between two percentiles again and again, for a profile). Needs `bash scripts/fixtures.sh` (tokenizer, converted instances) and the corpus at
 //! `../shared/schemastore`; llguidance comes from `$AMBRES_CACHE/llguidance-venv` (`python3 -m venv` it and
 //! `pip install llguidance`), skipped when absent. Labels are the `jsonschema` crate's.
 
@@ -128,6 +128,20 @@ fn main() -> BoxResult<()> {
     }
     if args.iter().any(|a| a == "--refusals") {
         return refusals(&corpus, stride, &options);
+    }
+    if let Some(name) = args
+        .iter()
+        .position(|a| a == "--regex")
+        .and_then(|i| args.get(i + 1))
+    {
+        // `--regex NAME`: that schema's regex, to read what the compiler writes.
+        let case = corpus.case(name)?;
+        let case_options = schemastore::options_for(&case, &options);
+        println!(
+            "{}",
+            constraint_to_regex(&Constraint::JsonSchema(case.schema), &case_options)?
+        );
+        return Ok(());
     }
     if args.iter().any(|a| a == "--first-masks") {
         return first_masks(&corpus, stride, &vocabulary, &options);
@@ -405,6 +419,69 @@ fn first_masks(
         quantiles(rows.iter().map(|r| ms(r.1) - r.2 - r.3).collect())
     );
     rows.sort_by_key(|row| std::cmp::Reverse(row.1));
+    // `--band LO HI [--repeat N]`: the schemas whose first mask ranks between the LO and HI percentiles,
+    // built again N times (default 20) each: a loop for `perf record` over the median, not the slowest.
+    if let Some(at) = args.iter().position(|a| a == "--band") {
+        let bound = |k: usize| -> BoxResult<f64> {
+            Ok(args.get(at + k).ok_or("--band LO HI")?.parse::<f64>()?)
+        };
+        let (lo, hi) = (bound(1)?, bound(2)?);
+        let repeat = args
+            .iter()
+            .position(|a| a == "--repeat")
+            .and_then(|i| args.get(i + 1))
+            .map(|s| s.parse::<usize>())
+            .transpose()?
+            .unwrap_or(20);
+        let rank = |q: f64| ((1.0 - q / 100.0) * rows.len() as f64).round() as usize;
+        let band: Vec<String> = rows[rank(hi)..rank(lo)]
+            .iter()
+            .map(|r| r.0.clone())
+            .collect();
+        let mut bytes: Vec<f64> = rows[rank(hi)..rank(lo)]
+            .iter()
+            .map(|r| r.4 as f64 / 1000.0)
+            .collect();
+        bytes.sort_by(f64::total_cmp);
+        if args.iter().any(|a| a == "--names") {
+            for (name, first, regex, automaton, bytes) in &rows[rank(hi)..rank(lo)] {
+                println!(
+                    "  {name}: {:.2} = {regex:.2} + {automaton:.2} + {:.2}, {bytes}",
+                    ms(*first),
+                    ms(*first) - regex - automaton
+                );
+            }
+        }
+        println!(
+            "band regex KB: min {:.0} median {:.0} max {:.0}",
+            bytes.first().copied().unwrap_or(0.0),
+            bytes.get(bytes.len() / 2).copied().unwrap_or(0.0),
+            bytes.last().copied().unwrap_or(0.0)
+        );
+        let cases: Vec<_> = band
+            .iter()
+            .filter_map(|name| corpus.case(name).ok())
+            .map(|case| {
+                let options = schemastore::options_for(&case, options);
+                (Constraint::JsonSchema(case.schema), options)
+            })
+            .collect();
+        let mut times: Vec<f64> = Vec::new();
+        for _ in 0..repeat {
+            for (constraint, options) in &cases {
+                let t = Instant::now();
+                let index = Arc::new(TokenIndex::build(constraint, vocabulary, options)?);
+                std::hint::black_box(Guide::new(Arc::clone(&index)).mask());
+                times.push(ms(t.elapsed()));
+            }
+        }
+        println!(
+            "band p{lo}-p{hi}: {} schemas built {repeat} times: {}",
+            cases.len(),
+            quantiles(times)
+        );
+        return Ok(());
+    }
     println!(
         "slowest: first mask = schema → regex + regex → automaton + the rest (ms), regex bytes"
     );

@@ -829,6 +829,54 @@ mod tests {
         }
     }
 
+    /// Groups whose texts share their first bytes (the key they are kept by) but differ after them, more
+    /// of them than are kept under one key, and a group whose text is a prefix of another one: each is
+    /// read as what it is written (the candidates are compared with the text ahead, not taken by key).
+    #[test]
+    fn groups_with_the_same_first_bytes_are_told_apart() {
+        let prefix = "(?:[ \\t\\n\\r]*,[ \\t\\n\\r]*\"common_prefix_";
+        let groups: Vec<String> = (0..12)
+            .map(|i| format!("{prefix}{}\":[0-9]{{{i}}})", "k".repeat(i + 1)))
+            .collect();
+        // Each group twice, in reverse the second time, and one nested in a longer group of the same
+        // start.
+        let mut pattern = format!("x{}", groups.concat());
+        for group in groups.iter().rev() {
+            pattern.push_str(&format!("{group}?"));
+        }
+        pattern.push_str(&format!("(?:{}|y)", groups[3]));
+        let mut own = Terms::new();
+        let mut parser = Parser::new(&pattern, &mut own, usize::MAX);
+        let own_root = parser.alternation(0).unwrap();
+        assert_eq!(parser.pos, pattern.len());
+        let mut general = Terms::new();
+        let hir = regex_syntax::parse(&pattern).unwrap();
+        let general_root = general.hir_term(&hir, usize::MAX).unwrap();
+        let member =
+            |i: usize| format!(",\"common_prefix_{}\":{}", "k".repeat(i + 1), "7".repeat(i));
+        let all: String = (0..12).map(member).collect();
+        let texts = [
+            format!("x{all}y"),
+            format!("x{all}{}{}", member(3), member(3)),
+            format!("x{all}{}{}y", member(11), member(0)),
+            format!("x{all}{}{}y", member(0), member(11)),
+            format!("x{all}{}", member(4)),
+            format!("x{all}{}y", member(5).replace("77777", "7777")),
+            format!("x{all}"),
+        ];
+        let mut accepted = 0;
+        for text in &texts {
+            let own_says = matches(&mut own, own_root, text.as_bytes());
+            assert_eq!(
+                own_says,
+                matches(&mut general, general_root, text.as_bytes()),
+                "{text}"
+            );
+            accepted += usize::from(own_says);
+        }
+        assert_eq!(accepted, 3, "accepted: the first three texts");
+    }
+
     /// A group read at a shallow level is read again where its copy would pass the nesting limit, so
     /// that text deeper than the own parser reads goes to `regex-syntax` as before.
     #[test]

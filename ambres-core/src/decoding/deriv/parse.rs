@@ -1,11 +1,12 @@
 //! The own regex parser of [`Terms::parse`](super::Terms::parse): the syntax the schema compiler writes
 //! (see the [`deriv`](super) module documentation), with each repeated group and class read once.
 
+use std::hash::Hasher;
 use std::sync::OnceLock;
 
 use regex_syntax::hir::{Class, ClassUnicode, ClassUnicodeRange, Hir, HirKind};
 
-use super::{EMPTY, NEST_LIMIT, Parsed, TermId, TermMap, Terms, UNBOUNDED, Unparsed};
+use super::{EMPTY, NEST_LIMIT, Parsed, TermHasher, TermId, TermMap, Terms, UNBOUNDED, Unparsed};
 
 /// A parsed alternative.
 enum Branch {
@@ -24,121 +25,42 @@ enum Atom {
 /// A regex the schema compiler writes repeats itself: each use of a `$ref`, each string body, each
 /// number is the same text again. The parser reads each distinct group `(…)` and class `[…]` once: a
 /// group or class whose text equals one read before is the same term (hash-consing would give the same
-/// id again), so its text is skipped. Candidates are found by a hash of each group's and class's text
-/// from one pass over the regex before parsing, and confirmed by comparing the texts.
+/// id again), so its text is skipped. The texts read are kept by a hash of their first bytes; at an
+/// opening `(` or `[` the few texts read with the same first bytes are compared with the text ahead, and
+/// one that equals it is the text of this group or class (from an opening bracket read as one, the bytes
+/// alone decide where it closes). No pass over the whole text is needed before parsing.
 pub(super) struct Parser<'a> {
     text: &'a str,
     pub(super) pos: usize,
     terms: &'a mut Terms,
     max_bytes: usize,
-    /// Every `(` and `[` (by the pre-pass), in text order.
-    spans: Vec<Span>,
-    /// (text hash, length) of a group or class read → where it was read, its term, its nesting height.
-    pub(super) read: TermMap<(u64, u32), (u32, TermId, usize)>,
+    /// Groups and classes read, by the hash of their first [`KEY_BYTES`] bytes (at most
+    /// [`MAX_CANDIDATES`] under one hash).
+    pub(super) read: TermMap<u64, Vec<Read>>,
     /// Classes written as one character or escape (`.`, `\d`) → their terms.
     sets: TermMap<&'a str, TermId>,
     /// The deepest group level entered so far within the group being read.
     deepest: usize,
 }
 
-/// A group's or a class's text, as the pre-pass found it.
+/// A group or class read: where its text starts and how long it is, its term and its nesting height.
 #[derive(Clone, Copy, Debug)]
-struct Span {
-    open: u32,
-    /// Just past its closing `)` or `]`; 0 when none was found.
-    close: u32,
-    /// The hash of `text[open..close]` (see [`spans`]).
-    hash: u64,
+pub(super) struct Read {
+    start: u32,
+    len: u32,
+    term: TermId,
+    height: usize,
 }
 
 /// Groups and classes shorter than this are parsed again (a lookup costs about as much).
-const MIN_SPAN: u32 = 8;
+const MIN_SPAN: usize = 8;
 
-/// A polynomial hash of text slices from one pass over the text (one multiplication a byte): with
-/// `H(i)` the Horner sum of the bytes before `i` (`H(i + 1) = H(i) × B + byte_i`, wrapping), the hash of
-/// `i..k` is `H(k) − H(i) × B^(k − i)`, the same for equal texts anywhere.
-const SPAN_BASE: u64 = 0x9E37_79B9_7F4A_7C15;
+/// How many first bytes of a group's or class's text key it among the texts read.
+const KEY_BYTES: usize = 32;
 
-/// `SPAN_BASE` to the power `n` (wrapping).
-fn span_power(mut n: u32) -> u64 {
-    let (mut power, mut base) = (1u64, SPAN_BASE);
-    while n > 0 {
-        if n & 1 == 1 {
-            power = power.wrapping_mul(base);
-        }
-        base = base.wrapping_mul(base);
-        n >>= 1;
-    }
-    power
-}
-
-/// Every group and class of `text` with the hash of its text: one pass that follows escapes and class
-/// brackets as the parser reads them (where it reads them differently, a text is only parsed again).
-fn spans(text: &str) -> Vec<Span> {
-    #[derive(Clone, Copy, PartialEq)]
-    enum Mode {
-        Plain,
-        Escape,
-        /// Just after `[` (a `^` or `]` here is not the end).
-        ClassStart,
-        /// Just after `[^`.
-        ClassNegated,
-        Class,
-        ClassEscape,
-    }
-    let mut spans = Vec::new();
-    // Open groups: (index in `spans`, the Horner sum at the open).
-    let mut groups: Vec<(usize, u64)> = Vec::new();
-    let mut class: (usize, u64) = (0, 0);
-    let mut sum = 0u64;
-    let mut mode = Mode::Plain;
-    let close = |spans: &mut Vec<Span>, (at, before): (usize, u64), sum: u64, end: usize| {
-        let span: &mut Span = &mut spans[at];
-        span.close = end as u32;
-        let len = span.close - span.open;
-        span.hash = sum.wrapping_sub(before.wrapping_mul(span_power(len)));
-    };
-    for (i, &byte) in text.as_bytes().iter().enumerate() {
-        let open = (spans.len(), sum);
-        sum = sum.wrapping_mul(SPAN_BASE).wrapping_add(u64::from(byte));
-        mode = match (mode, byte) {
-            (Mode::Plain, b'\\') => Mode::Escape,
-            (Mode::Plain, b'(') => {
-                groups.push(open);
-                spans.push(Span {
-                    open: i as u32,
-                    close: 0,
-                    hash: 0,
-                });
-                Mode::Plain
-            }
-            (Mode::Plain, b')') => {
-                if let Some(group) = groups.pop() {
-                    close(&mut spans, group, sum, i + 1);
-                }
-                Mode::Plain
-            }
-            (Mode::Plain, b'[') => {
-                class = open;
-                spans.push(Span {
-                    open: i as u32,
-                    close: 0,
-                    hash: 0,
-                });
-                Mode::ClassStart
-            }
-            (Mode::Plain | Mode::Escape, _) => Mode::Plain,
-            (Mode::ClassStart, b'^') => Mode::ClassNegated,
-            (Mode::ClassStart | Mode::ClassNegated | Mode::Class, b'\\') => Mode::ClassEscape,
-            (Mode::Class, b']') => {
-                close(&mut spans, class, sum, i + 1);
-                Mode::Plain
-            }
-            (_, _) => Mode::Class,
-        };
-    }
-    spans
-}
+/// The most texts read kept under one key (texts with the same first bytes); a later one is parsed
+/// wherever it occurs. Bounds the comparisons at one opening bracket.
+const MAX_CANDIDATES: usize = 8;
 
 impl<'a> Parser<'a> {
     pub(super) fn new(text: &'a str, terms: &'a mut Terms, max_bytes: usize) -> Parser<'a> {
@@ -147,51 +69,52 @@ impl<'a> Parser<'a> {
             pos: 0,
             terms,
             max_bytes,
-            spans: spans(text),
             read: TermMap::default(),
             sets: TermMap::default(),
             deepest: 0,
         }
     }
 
+    /// The key of the text from `open`: a hash of its first [`KEY_BYTES`] bytes.
+    fn key(&self, open: usize) -> u64 {
+        let bytes = self.text.as_bytes();
+        let end = bytes.len().min(open + KEY_BYTES);
+        let mut hasher = TermHasher::default();
+        hasher.write(&bytes[open..end]);
+        hasher.finish()
+    }
+
     /// The term of the group or class opening at `open`, when the same text was read before (and its
     /// groups fit under the nesting limit from `depth`): the parser then stands past it.
     fn known(&mut self, open: usize, depth: usize) -> Option<TermId> {
-        let at = self
-            .spans
-            .binary_search_by_key(&(open as u32), |span| span.open)
-            .ok()?;
-        let span = self.spans[at];
-        let len = span.close.checked_sub(span.open)?;
-        if len < MIN_SPAN {
+        let bytes = self.text.as_bytes();
+        let read = *self.read.get(&self.key(open))?.iter().find(|read| {
+            let (start, len) = (read.start as usize, read.len as usize);
+            bytes.get(open..open + len) == Some(&bytes[start..start + len])
+        })?;
+        if depth + read.height >= NEST_LIMIT {
             return None;
         }
-        let &(start, term, height) = self.read.get(&(span.hash, len))?;
-        let (start, len) = (start as usize, len as usize);
-        if depth + height >= NEST_LIMIT
-            || self.text.as_bytes()[start..start + len] != self.text.as_bytes()[open..open + len]
-        {
-            return None;
-        }
-        self.pos = span.close as usize;
-        self.deepest = self.deepest.max(depth + height);
-        Some(term)
+        self.pos = open + read.len as usize;
+        self.deepest = self.deepest.max(depth + read.height);
+        Some(read.term)
     }
 
     /// Records `term` as the reading of the group or class from `open` to here.
     fn remember(&mut self, open: usize, term: TermId, height: usize) {
-        let Ok(at) = self
-            .spans
-            .binary_search_by_key(&(open as u32), |span| span.open)
-        else {
+        let len = self.pos - open;
+        if len < MIN_SPAN {
             return;
-        };
-        let span = self.spans[at];
-        let len = span.close.wrapping_sub(span.open);
-        if span.close as usize == self.pos && len >= MIN_SPAN {
-            self.read
-                .entry((span.hash, len))
-                .or_insert((span.open, term, height));
+        }
+        let key = self.key(open);
+        let candidates = self.read.entry(key).or_default();
+        if candidates.len() < MAX_CANDIDATES {
+            candidates.push(Read {
+                start: open as u32,
+                len: len as u32,
+                term,
+                height,
+            });
         }
     }
 

@@ -18,6 +18,10 @@ const MAX_UNIQUE_DOMAIN: usize = 32;
 
 /// The largest `minContains` compiled (its regex holds that many copies of the element).
 const MAX_MIN_CONTAINS: u64 = 8;
+
+/// The most links in the chain of an object's optional members (see [`Compiler::optional_members`]): each
+/// link nests one group deeper. More members than this are linked in blocks.
+const MAX_OPTIONAL_LINKS: usize = 8;
 use crate::{Error, Result};
 
 impl<'a> Compiler<'a> {
@@ -90,24 +94,7 @@ impl<'a> Compiler<'a> {
                 body.push_str(&format!("(?:{sep}{e})*"));
             }
         } else {
-            // Alternatives by the first property present.
-            let mut alts = Vec::new();
-            for (i, (m, _)) in members.iter().enumerate() {
-                let mut alt = m.clone();
-                for (later, _) in &members[i + 1..] {
-                    alt.push_str(&format!("(?:{sep}{later})?"));
-                }
-                if let Some(e) = &extra {
-                    alt.push_str(&format!("(?:{sep}{e})*"));
-                }
-                alts.push(self.sized(alt)?);
-            }
-            if let Some(e) = &extra {
-                alts.push(format!("{e}(?:{sep}{e})*"));
-            }
-            if !alts.is_empty() {
-                body = format!("(?:{})?", alts.join("|"));
-            }
+            body = self.optional_members(&members, extra.as_deref())?;
         }
         self.sized(format!(r"\{{{ws}{body}{ws}\}}")).map(Some)
     }
@@ -330,6 +317,53 @@ impl<'a> Compiler<'a> {
             (false, Some(e)) => format!("(?:{all}|{e}{tail})?"),
             (false, None) => format!("(?:{all})?"),
         })
+    }
+
+    /// The body of an object none of whose `members` is required: any of them in order, then any number
+    /// of `extra` members, or nothing.
+    ///
+    /// Written so that the text stays linear in the members: with `Q(i)` a non-empty ordered choice from
+    /// members `i…`, `Q(i) = (?:(?:m_i,)?Q(i+1)|m_i)` holds each member twice (listing the alternatives by
+    /// the first member present held member `i` `i` times and the extra member once per alternative). The
+    /// chain nests one group a link, so members are linked in at most [`MAX_OPTIONAL_LINKS`] blocks, each
+    /// block one alternative per first member present. Then `(?:(?:Q(0)|e)(?:,e)*)?`: the same language
+    /// as `Q(0)(?:,e)*|e(?:,e)*|ε`, with `e` written twice.
+    fn optional_members(&self, members: &[(String, bool)], extra: Option<&str>) -> Result<String> {
+        let ws = &self.ws;
+        let sep = format!("{ws},{ws}");
+        let block = members.len().div_ceil(MAX_OPTIONAL_LINKS).max(1);
+        // Each block: a non-empty ordered choice of its members, by the first one present.
+        let mut blocks: Vec<String> = Vec::new();
+        for chunk in members.chunks(block) {
+            let mut alts = Vec::with_capacity(chunk.len());
+            for (i, (m, _)) in chunk.iter().enumerate() {
+                let mut alt = m.clone();
+                for (later, _) in &chunk[i + 1..] {
+                    alt.push_str(&format!("(?:{sep}{later})?"));
+                }
+                alts.push(alt);
+            }
+            blocks.push(match alts.len() {
+                1 => alts.pop().unwrap_or_default(),
+                _ => self.sized(format!("(?:{})", alts.join("|")))?,
+            });
+        }
+        // Linked from the last block back.
+        let mut chain: Option<String> = None;
+        for b in blocks.into_iter().rev() {
+            chain = Some(match chain {
+                None => b,
+                Some(rest) => self.sized(format!("(?:(?:{b}{sep})?{rest}|{b})"))?,
+            });
+        }
+        let first = match (chain, extra) {
+            (None, None) => return Ok(String::new()),
+            (Some(chain), None) => return Ok(format!("(?:{chain})?")),
+            (None, Some(e)) => e.to_string(),
+            (Some(chain), Some(e)) => format!("(?:{chain}|{e})"),
+        };
+        let e = extra.unwrap_or_default();
+        self.sized(format!("(?:{first}(?:{sep}{e})*)?"))
     }
 
     /// The key patterns of `patternProperties`, translated.

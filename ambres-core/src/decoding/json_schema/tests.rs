@@ -115,6 +115,50 @@ fn properties_keep_order_and_optional_ones_may_be_absent() {
 }
 
 #[test]
+fn many_optional_properties_take_every_ordered_subset_and_nothing_else() {
+    // Eleven members: more than the chain's links, so they are written in blocks of two.
+    let names: Vec<String> = (0..11).map(|i| format!("p{i}")).collect();
+    let properties: serde_json::Map<String, serde_json::Value> = names
+        .iter()
+        .map(|n| (n.clone(), json!({"type": "integer"})))
+        .collect();
+    let closed = checker(
+        json!({"type": "object", "properties": properties.clone(), "additionalProperties": false}),
+    );
+    let open = checker(
+        json!({"type": "object", "properties": properties, "additionalProperties": {"type": "boolean"}}),
+    );
+    let object = |members: &[String]| format!("{{{}}}", members.join(","));
+    for subset in 0u32..1 << names.len() {
+        let members: Vec<String> = (0..names.len())
+            .filter(|i| subset & (1 << i) != 0)
+            .map(|i| format!("\"{}\":{i}", names[i]))
+            .collect();
+        let text = object(&members);
+        assert!(closed(&text) && open(&text), "{text}");
+        let mut extra = members.clone();
+        extra.extend(["\"z\":true".to_string(), "\"y\":false".to_string()]);
+        assert!(
+            open(&object(&extra)) && !closed(&object(&extra)),
+            "{extra:?}"
+        );
+        if members.len() >= 2 {
+            let mut swapped = members.clone();
+            swapped.swap(0, members.len() - 1);
+            assert!(
+                !closed(&object(&swapped)) && !open(&object(&swapped)),
+                "{swapped:?}"
+            );
+            let mut repeated = members.clone();
+            repeated.push(members[0].clone());
+            assert!(!closed(&object(&repeated)), "{repeated:?}");
+        }
+    }
+    assert!(open(r#"{"z":true}"#) && !open(r#"{"z":1}"#) && !open(r#"{"z":true,"p0":0}"#));
+    assert!(!closed(r#"{,"p1":1}"#) && !closed(r#"{"p1":1,}"#));
+}
+
+#[test]
 fn required_properties_not_listed_follow_the_listed_ones() {
     let schema = json!({"type": "object", "properties": {"a": {"type": "null"}}, "required": ["z"], "additionalProperties": {"type": "boolean"}});
     assert_language(
