@@ -877,6 +877,22 @@ mod tests {
         assert_eq!(accepted, 3, "accepted: the first three texts");
     }
 
+    /// A group shorter than the longest key is found again wherever it is written: its key holds no
+    /// byte past its own text, so what follows a copy does not matter.
+    #[test]
+    fn a_short_group_is_found_again_in_another_context() {
+        let group = "(?:ab|cd|efg)";
+        let pattern = format!("{group}x{group}yy{group}[0-9]{group}");
+        let mut terms = Terms::new();
+        let mut parser = Parser::new(&pattern, &mut terms, usize::MAX);
+        let root = parser.alternation(0).unwrap();
+        assert_eq!(parser.pos, pattern.len());
+        let kept: usize = parser.read.values().map(Vec::len).sum();
+        assert_eq!(kept, 1, "the group is read once and found three times");
+        assert!(matches(&mut terms, root, b"abxcdyyefg5ab"));
+        assert!(!matches(&mut terms, root, b"abxcdyyef5ab"));
+    }
+
     /// A group read at a shallow level is read again where its copy would pass the nesting limit, so
     /// that text deeper than the own parser reads goes to `regex-syntax` as before.
     #[test]

@@ -25,18 +25,20 @@ enum Atom {
 /// A regex the schema compiler writes repeats itself: each use of a `$ref`, each string body, each
 /// number is the same text again. The parser reads each distinct group `(…)` and class `[…]` once: a
 /// group or class whose text equals one read before is the same term (hash-consing would give the same
-/// id again), so its text is skipped. The texts read are kept by a hash of their first bytes; at an
-/// opening `(` or `[` the few texts read with the same first bytes are compared with the text ahead, and
-/// one that equals it is the text of this group or class (from an opening bracket read as one, the bytes
-/// alone decide where it closes). No pass over the whole text is needed before parsing.
+/// id again), so its text is skipped. The texts read are kept by a hash of their first 8, 16, 24 or 32
+/// bytes (as many as the text has, so the key never holds bytes past its end and a copy is found in any
+/// context); at an opening `(` or `[` the few texts read under the keys of the bytes ahead are compared
+/// with the text ahead, and one that equals it is the text of this group or class (from an opening
+/// bracket read as one, the bytes alone decide where it closes). No pass over the whole text is needed
+/// before parsing.
 pub(super) struct Parser<'a> {
     text: &'a str,
     pub(super) pos: usize,
     terms: &'a mut Terms,
     max_bytes: usize,
-    /// Groups and classes read, by the hash of their first [`KEY_BYTES`] bytes (at most
-    /// [`MAX_CANDIDATES`] under one hash).
-    pub(super) read: TermMap<u64, Vec<Read>>,
+    /// Groups and classes read, by (the hash of their first `8 × n` bytes, `n`), `n` at most
+    /// [`KEY_WORDS`] and within the text (at most [`MAX_CANDIDATES`] under one key).
+    pub(super) read: TermMap<(u64, u8), Vec<Read>>,
     /// Classes written as one character or escape (`.`, `\d`) → their terms.
     sets: TermMap<&'a str, TermId>,
     /// The deepest group level entered so far within the group being read.
@@ -52,11 +54,12 @@ pub(super) struct Read {
     height: usize,
 }
 
-/// Groups and classes shorter than this are parsed again (a lookup costs about as much).
+/// Groups and classes shorter than this are parsed again (a lookup costs about as much); at least one
+/// key word (8 bytes), so that every text read has a key.
 const MIN_SPAN: usize = 8;
 
-/// How many first bytes of a group's or class's text key it among the texts read.
-const KEY_BYTES: usize = 32;
+/// The most eight-byte words of a group's or class's text that key it among the texts read.
+const KEY_WORDS: usize = 4;
 
 /// The most texts read kept under one key (texts with the same first bytes); a later one is parsed
 /// wherever it occurs. Bounds the comparisons at one opening bracket.
@@ -75,22 +78,34 @@ impl<'a> Parser<'a> {
         }
     }
 
-    /// The key of the text from `open`: a hash of its first [`KEY_BYTES`] bytes.
-    fn key(&self, open: usize) -> u64 {
-        let bytes = self.text.as_bytes();
-        let end = bytes.len().min(open + KEY_BYTES);
+    /// The keys of the text from `open` up to `len` bytes: the hashes of its first 8, 16, 24 and 32
+    /// bytes, as far as they fit (the first `n` of the array).
+    fn keys(&self, open: usize, len: usize) -> ([(u64, u8); KEY_WORDS], usize) {
+        let words = self.text.as_bytes()[open..open + len.min(self.text.len() - open)]
+            .chunks_exact(8)
+            .take(KEY_WORDS);
+        let mut keys = [(0, 0); KEY_WORDS];
         let mut hasher = TermHasher::default();
-        hasher.write(&bytes[open..end]);
-        hasher.finish()
+        let mut n = 0;
+        for word in words {
+            hasher.add(u64::from_le_bytes(word.try_into().expect("eight bytes")));
+            keys[n] = (hasher.finish(), n as u8 + 1);
+            n += 1;
+        }
+        (keys, n)
     }
 
     /// The term of the group or class opening at `open`, when the same text was read before (and its
     /// groups fit under the nesting limit from `depth`): the parser then stands past it.
     fn known(&mut self, open: usize, depth: usize) -> Option<TermId> {
         let bytes = self.text.as_bytes();
-        let read = *self.read.get(&self.key(open))?.iter().find(|read| {
-            let (start, len) = (read.start as usize, read.len as usize);
-            bytes.get(open..open + len) == Some(&bytes[start..start + len])
+        let (keys, n) = self.keys(open, usize::MAX);
+        // The longest keys first: their texts share the most bytes with the text ahead.
+        let read = *keys[..n].iter().rev().find_map(|key| {
+            self.read.get(key)?.iter().find(|read| {
+                let (start, len) = (read.start as usize, read.len as usize);
+                bytes.get(open..open + len) == Some(&bytes[start..start + len])
+            })
         })?;
         if depth + read.height >= NEST_LIMIT {
             return None;
@@ -106,8 +121,8 @@ impl<'a> Parser<'a> {
         if len < MIN_SPAN {
             return;
         }
-        let key = self.key(open);
-        let candidates = self.read.entry(key).or_default();
+        let (keys, n) = self.keys(open, len);
+        let candidates = self.read.entry(keys[n - 1]).or_default();
         if candidates.len() < MAX_CANDIDATES {
             candidates.push(Read {
                 start: open as u32,
