@@ -39,7 +39,7 @@ pub(super) struct Parser<'a> {
     /// Groups and classes read, by (the hash of their first `8 × n` bytes, `n`), `n` at most
     /// [`KEY_WORDS`] and within the text (at most [`MAX_CANDIDATES`] under one key).
     pub(super) read: TermMap<(u64, u8), Vec<Read>>,
-    /// Classes written as one character or escape (`.`, `\d`) → their terms.
+    /// Classes by their text (`.`, `\d`, `[…]`) → their terms.
     sets: TermMap<&'a str, TermId>,
     /// The deepest group level entered so far within the group being read.
     deepest: usize,
@@ -133,7 +133,7 @@ impl<'a> Parser<'a> {
         }
     }
 
-    /// The term of the class written `text` (one character or escape), built the first time.
+    /// The term of the class written `text`, built the first time.
     fn set_once(&mut self, text: &'a str, build: impl FnOnce(&mut Terms) -> TermId) -> TermId {
         if let Some(&term) = self.sets.get(text) {
             return term;
@@ -288,7 +288,10 @@ impl<'a> Parser<'a> {
                     return Ok(Err(known));
                 }
                 let class = self.class()?;
-                let term = self.terms.class(&class);
+                // Built once per class text, however short (the UTF-8 sequences of a negated class
+                // are many terms).
+                let text = &self.text[open..self.pos];
+                let term = self.set_once(text, |terms| terms.class(&class));
                 self.remember(open, term, 0);
                 Err(term)
             }

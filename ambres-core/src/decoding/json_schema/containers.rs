@@ -348,14 +348,23 @@ impl<'a> Compiler<'a> {
                 _ => self.sized(format!("(?:{})", alts.join("|")))?,
             });
         }
-        // Linked from the last block back.
-        let mut chain: Option<String> = None;
-        for b in blocks.into_iter().rev() {
-            chain = Some(match chain {
-                None => b,
-                Some(rest) => self.sized(format!("(?:(?:{b}{sep})?{rest}|{b})"))?,
-            });
-        }
+        // Linked: `(?:(?:B0,)?(?:(?:B1,)?…Bk|B1)|B0)`, written front to back in one string (nesting
+        // each link around the text of the rest would copy the rest once per link).
+        let chain = match blocks.split_last() {
+            None => None,
+            Some((last, front)) => {
+                let bytes = blocks.iter().map(|b| 2 * b.len() + sep.len() + 10).sum();
+                let mut chain = String::with_capacity(bytes);
+                for b in front {
+                    chain.extend(["(?:(?:", b, &sep, ")?"]);
+                }
+                chain.push_str(last);
+                for b in front.iter().rev() {
+                    chain.extend(["|", b, ")"]);
+                }
+                Some(self.sized(chain)?)
+            }
+        };
         let first = match (chain, extra) {
             (None, None) => return Ok(String::new()),
             (Some(chain), None) => return Ok(format!("(?:{chain})?")),
