@@ -12,10 +12,17 @@
 //!   llama.cpp's build of `rope_ext` computes (GCC contracts the C expression; checked against it by the
 //!   tests). candle-nn's `rope_i` rounds both products.
 //!
-//! Other devices and dtypes use candle's operation.
+//! - [`swiglu`]: the gated feed-forward's `silu(gate) · up`, ggml's `swiglu_split`
+//!   ([`ggml_vec::swiglu_row`]: its vectorised exponential). candle-nn's `silu` times `up` differs in the
+//!   last bits on about a quarter of the values.
+//!
+//! Other devices and dtypes use candle's operation. The attention's float operations are in
+//! `ggml_attention.rs`.
 
 use candle_core::quantized::QTensor;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+
+use crate::ggml_vec;
 
 /// RMS normalization over the last dimension, times a weight (as candle-transformers'
 /// `quantized_nn::RmsNorm`, in ggml's arithmetic on the CPU).
@@ -86,6 +93,70 @@ pub(crate) fn rope_interleaved(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result
     Tensor::from_vec(out, (batch, heads, length, dim), x.device())
 }
 
+/// `silu(gate) · up` elementwise (tensors of one shape), as ggml's `swiglu_split` computes it on the CPU
+/// (candle's `silu` and product elsewhere).
+pub(crate) fn swiglu(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    let on_cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
+    if on_cpu(gate) && on_cpu(up) {
+        gate.contiguous()?
+            .apply_op2_no_bwd(&up.contiguous()?, &SwigluOp)
+    } else {
+        candle_nn::ops::silu(gate)? * up
+    }
+}
+
+/// The CPU operation behind [`swiglu`].
+struct SwigluOp;
+
+impl CustomOp2 for SwigluOp {
+    fn name(&self) -> &'static str {
+        "ggml-swiglu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        gate: &CpuStorage,
+        gate_layout: &Layout,
+        up: &CpuStorage,
+        up_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(gate), CpuStorage::F32(up)) = (gate, up) else {
+            candle_core::bail!("ggml-swiglu takes f32 tensors")
+        };
+        let (Some((g0, g1)), Some((u0, u1))) = (
+            gate_layout.contiguous_offsets(),
+            up_layout.contiguous_offsets(),
+        ) else {
+            candle_core::bail!("ggml-swiglu takes contiguous tensors")
+        };
+        if gate_layout.shape() != up_layout.shape() {
+            candle_core::bail!(
+                "ggml-swiglu: gate {:?} and up {:?} differ in shape",
+                gate_layout.shape(),
+                up_layout.shape()
+            )
+        }
+        let (gate, up) = (&gate[g0..g1], &up[u0..u1]);
+        // ggml works row by row: where the vectorised part of a row ends depends on the row's width.
+        let width = gate_layout
+            .shape()
+            .dims()
+            .last()
+            .copied()
+            .unwrap_or(1)
+            .max(1);
+        let mut out = vec![0f32; gate.len()];
+        for ((dst, g), u) in out
+            .chunks_mut(width)
+            .zip(gate.chunks(width))
+            .zip(up.chunks(width))
+        {
+            ggml_vec::swiglu_row(g, u, dst);
+        }
+        Ok((CpuStorage::F32(out), gate_layout.shape().clone()))
+    }
+}
+
 /// The CPU operation behind [`RmsNorm`].
 struct RmsNormOp {
     eps: f32,
@@ -146,27 +217,7 @@ mod tests {
     use crate::test_util::scaled_values as values;
     use candle_core::Device;
 
-    /// Computes `out` in ggml's context `ctx` on one thread, frees the context and returns `out`'s first
-    /// `len` values.
-    ///
-    /// # Safety
-    /// `ctx` is a live context made by `ggml_init` that holds `out` with at least `len` f32 values.
-    unsafe fn compute(
-        ctx: *mut llama_cpp_sys_2::ggml_context,
-        out: *mut llama_cpp_sys_2::ggml_tensor,
-        len: usize,
-    ) -> Vec<f32> {
-        use llama_cpp_sys_2 as sys;
-        // SAFETY: the caller's contract; the values are copied out before the context is freed.
-        unsafe {
-            let graph = sys::ggml_new_graph(ctx);
-            sys::ggml_build_forward_expand(graph, out);
-            sys::ggml_graph_compute_with_ctx(ctx, graph, 1);
-            let values = std::slice::from_raw_parts(sys::ggml_get_data_f32(out), len).to_vec();
-            sys::ggml_free(ctx);
-            values
-        }
-    }
+    use crate::test_util::ggml_compute as compute;
 
     /// ggml's `rms_norm` followed by `mul` (llama.cpp's norm), computed by ggml (linked in through
     /// llama.cpp) on one CPU thread: `rows` rows of `x`.
@@ -320,6 +371,75 @@ mod tests {
             rope_interleaved(&x, &cos, &sin).is_err(),
             "tables for 2 positions, 3 given"
         );
+    }
+
+    /// ggml's `swiglu_split(gate, up)` on `rows` rows of `width`.
+    fn ggml_swiglu(gate: &[f32], up: &[f32], width: usize) -> Vec<f32> {
+        use llama_cpp_sys_2 as sys;
+        let rows = gate.len() / width;
+        // SAFETY: a private context sized for the tensors and the graph; each tensor written within its
+        // size before the graph runs; freed by `compute`.
+        unsafe {
+            sys::ggml_cpu_init();
+            let ctx = sys::ggml_init(sys::ggml_init_params {
+                mem_size: 12 * gate.len() + (1 << 20),
+                mem_buffer: std::ptr::null_mut(),
+                no_alloc: false,
+            });
+            assert!(!ctx.is_null());
+            let tensor = |data: &[f32]| {
+                let t = sys::ggml_new_tensor_2d(ctx, sys::GGML_TYPE_F32, width as i64, rows as i64);
+                std::ptr::copy_nonoverlapping(data.as_ptr(), sys::ggml_get_data_f32(t), data.len());
+                t
+            };
+            let out = sys::ggml_swiglu_split(ctx, tensor(gate), tensor(up));
+            compute(ctx, out, gate.len())
+        }
+    }
+
+    #[test]
+    fn swiglu_equals_ggmls_bit_for_bit() {
+        if !crate::test_util::ggml_runs_our_vector_arithmetic() {
+            return;
+        }
+        let device = Device::Cpu;
+        // SmolLM2's feed-forward width, and widths whose rows end in a scalar tail.
+        for (width, rows) in [(1536, 5), (203, 3), (5, 2)] {
+            let gate = values(width * rows, 11, 9.0);
+            let up = values(width * rows, 12, 3.0);
+            let tensor =
+                |v: &[f32]| Tensor::from_vec(v.to_vec(), (1, rows, width), &device).unwrap();
+            let ours = swiglu(&tensor(&gate), &tensor(&up))
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let theirs = ggml_swiglu(&gate, &up, width);
+            for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+                assert_eq!(
+                    a.to_bits(),
+                    b.to_bits(),
+                    "{width}x{rows}, value {i}: ours {a}, ggml {b}"
+                );
+            }
+            let candle = (candle_nn::ops::silu(&tensor(&gate)).unwrap() * tensor(&up))
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let differing = candle.iter().zip(&theirs).filter(|(a, b)| a != b).count();
+            eprintln!(
+                "{width}x{rows}: candle's silu · up differs from ggml's on {differing} of {} values",
+                theirs.len()
+            );
+        }
+        let (a, b) = (
+            Tensor::zeros((2, 3), DType::F32, &device).unwrap(),
+            Tensor::zeros((3, 2), DType::F32, &device).unwrap(),
+        );
+        assert!(swiglu(&a, &b).is_err(), "shapes differ");
     }
 
     #[test]

@@ -78,7 +78,7 @@ impl Format {
 }
 
 /// Whether this CPU runs the kernels of this module (AVX2, FMA and F16C, detected once).
-fn simd_available() -> bool {
+pub(crate) fn simd_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
@@ -344,7 +344,7 @@ fn reference_dot(format: Format, weights: &[u8], acts: &Activations, row: usize)
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
+pub(crate) mod avx2 {
     use std::arch::x86_64::*;
 
     use super::{Activations, BLOCK, COLUMNS, Format};
@@ -381,7 +381,7 @@ mod avx2 {
     /// The sum of the eight lanes, in ggml's `hsum_float_8` order.
     #[inline]
     #[target_feature(enable = "avx2")]
-    unsafe fn hsum(x: __m256) -> f32 {
+    pub(crate) unsafe fn hsum(x: __m256) -> f32 {
         let r = _mm_add_ps(_mm256_extractf128_ps::<1>(x), _mm256_castps256_ps128(x));
         let r = _mm_add_ps(r, _mm_movehl_ps(r, r));
         _mm_cvtss_f32(_mm_add_ss(r, _mm_movehdup_ps(r)))

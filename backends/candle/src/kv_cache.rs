@@ -41,6 +41,15 @@ impl KvCache {
         self.stored.as_ref().map_or(0, |s| s.len)
     }
 
+    /// Keeps only the first `len` positions (all of them when it holds fewer). The buffer is shared
+    /// as before: the next append finds this handle behind the high-water mark and copies its positions
+    /// into a new buffer, so other handles' positions stay as they are.
+    pub(crate) fn truncate(&mut self, len: usize) {
+        if let Some(stored) = &mut self.stored {
+            stored.len = stored.len.min(len);
+        }
+    }
+
     /// Appends `new` (batch, heads, n, head_dim) after the positions held and returns all of them
     /// (batch, heads, len + n, head_dim).
     pub(crate) fn append(&mut self, new: &Tensor) -> Result<Tensor> {
@@ -143,6 +152,26 @@ mod tests {
         let mut from_snapshot = snapshot;
         let view = from_snapshot.append(&step(5.0, 1)).unwrap();
         assert_eq!(positions(&view), [1.0, 1.0, 5.0]);
+    }
+
+    #[test]
+    fn a_truncated_handle_continues_after_its_prefix_and_leaves_others_alone() {
+        let mut live = KvCache::default();
+        live.append(&step(1.0, 3)).unwrap();
+        let kept = live.clone();
+        let mut cut = live.clone();
+        cut.truncate(9);
+        assert_eq!(cut.len(), 3, "truncating past the end keeps all");
+        cut.truncate(1);
+        assert_eq!(cut.len(), 1);
+        let view = cut.append(&step(2.0, 1)).unwrap();
+        assert_eq!(positions(&view), [1.0, 2.0]);
+        let view = live.append(&step(3.0, 1)).unwrap();
+        assert_eq!(positions(&view), [1.0, 1.0, 1.0, 3.0]);
+        assert_eq!(kept.len(), 3);
+        let mut empty = KvCache::default();
+        empty.truncate(0);
+        assert_eq!(empty.len(), 0);
     }
 
     #[test]

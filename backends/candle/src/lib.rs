@@ -63,7 +63,9 @@
 
 mod folder;
 mod gemma3;
+mod ggml_attention;
 mod ggml_ops;
+mod ggml_vec;
 mod gguf;
 mod image_session;
 mod imageops;

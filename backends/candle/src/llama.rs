@@ -12,8 +12,14 @@
 //! SmolLM2), an `output.weight` that is listed but unreadable is an error instead of a silent tie, and the
 //! file's `rope.freq_base`, when present, must be a number. Mixture-of-experts files
 //! (`llama.expert_count` > 1) load through `quantized_llama` instead ([`is_dense`]).
+//!
+//! On the CPU every operation follows the arithmetic of llama.cpp's CPU backend, so that the two agree
+//! bit for bit: the products (`kernels.rs`), the norms, rotary positions and `silu(gate) · up`
+//! (`ggml_ops.rs`), and the attention (`ggml_attention.rs`: `q · kᵀ`, the softmax with llama.cpp's
+//! scale `1 / √head` inside it and its causal mask, the weighted values, each summed in ggml's order).
 
-use crate::ggml_ops::RmsNorm;
+use crate::ggml_attention;
+use crate::ggml_ops::{RmsNorm, swiglu};
 use candle_core::quantized::{QMatMul, gguf_file};
 use candle_core::{Device, IndexOp, Module, Result, Tensor};
 
@@ -143,7 +149,7 @@ impl Llama {
             self.max_positions,
         )?;
         let mask = if length > 1 {
-            Some(candle_transformers::utils::build_causal_mask(
+            Some(ggml_attention::causal_mask(
                 length,
                 position,
                 tokens.device(),
@@ -164,12 +170,22 @@ impl Llama {
             )?;
             let x1 = (attended + &x)?;
             let h = layer.ffn_norm.forward(&x1)?;
-            let gated =
-                (candle_nn::ops::silu(&layer.gate.forward(&h)?)? * layer.up.forward(&h)?)?;
+            let gated = swiglu(&layer.gate.forward(&h)?, &layer.up.forward(&h)?)?;
             x = (layer.down.forward(&gated)? + x1)?;
         }
         let x = self.norm.forward(&x)?;
         self.output.forward(&x.i((.., length - 1, ..))?)
+    }
+}
+
+impl Llama {
+    /// Keeps the first `positions` positions of the KV cache (all of them when it holds fewer), so the
+    /// next forward pass continues after them.
+    pub(crate) fn truncate(&mut self, positions: usize) {
+        for layer in &mut self.layers {
+            layer.keys.truncate(positions);
+            layer.values.truncate(positions);
+        }
     }
 }
 
@@ -238,48 +254,28 @@ impl Layer {
             self.values = KvCache::default();
         }
         let (k, v) = (self.keys.append(&k)?, self.values.append(&v)?);
-        let scores = grouped_scores(&q, &k, kv_heads)?;
-        let scores = match mask {
-            None => scores,
-            Some(mask) => {
-                let mask = mask.broadcast_as(scores.shape())?;
-                let hidden = Tensor::new(f32::NEG_INFINITY, scores.device())?
-                    .broadcast_as(scores.shape().dims())?;
-                mask.where_cond(&hidden, &scores)?
-            }
-        };
-        let weights = candle_nn::ops::softmax_last_dim(&scores)?;
-        let out = grouped_values(&weights, &v)?
+        // llama.cpp's scale, computed in f32 as its graph builder computes it.
+        let scale = 1.0 / (head_dim as f32).sqrt();
+        let weights = ggml_attention::soft_max(&ggml_attention::scores(&q, &k)?, mask, scale)?;
+        let out = ggml_attention::weighted_values(&weights, &v)?
             .transpose(1, 2)?
             .reshape((batch, length, width))?;
         self.o.forward(&out)
     }
 }
 
-/// Attention scores `q · kᵀ / √head_dim` (batch, heads, length, keys) for grouped-query attention
-/// without repeating the cache per query head: the query heads that share a key/value head (head `h`
-/// uses key head `h / (heads / kv_heads)`, as candle-transformers' `repeat_kv` pairs them) are stacked as
-/// the rows of one product against that head's keys, read in place from the cache.
+/// Attention scores `q · kᵀ / √head_dim` (batch, heads, length, keys) with candle's product
+/// ([`ggml_attention::candle_scores`]: grouped-query attention without repeating the cache per query
+/// head), as Gemma 3's module computes them; this module uses [`ggml_attention::scores`].
 pub(crate) fn grouped_scores(q: &Tensor, k: &Tensor, kv_heads: usize) -> Result<Tensor> {
-    let (batch, heads, length, head_dim) = q.dims4()?;
-    let keys = k.dim(2)?;
-    let q = q
-        .contiguous()?
-        .reshape((batch, kv_heads, heads / kv_heads * length, head_dim))?;
-    (q.matmul(&k.t()?)? / (head_dim as f64).sqrt())?.reshape((batch, heads, length, keys))
+    if k.dim(1)? != kv_heads {
+        candle_core::bail!("keys {:?} do not have {kv_heads} heads", k.shape())
+    }
+    ggml_attention::candle_scores(q, k)? / (q.dim(3)? as f64).sqrt()
 }
 
-/// `weights · v` (batch, heads, length, head_dim) for attention weights (batch, heads, length, keys)
-/// over the key/value heads' values (batch, kv_heads, keys, head_dim), grouped as [`grouped_scores`].
-pub(crate) fn grouped_values(weights: &Tensor, v: &Tensor) -> Result<Tensor> {
-    let (batch, heads, length, keys) = weights.dims4()?;
-    let (_, kv_heads, _, head_dim) = v.dims4()?;
-    weights
-        .contiguous()?
-        .reshape((batch, kv_heads, heads / kv_heads * length, keys))?
-        .matmul(v)?
-        .reshape((batch, heads, length, head_dim))
-}
+/// `weights · v` with candle's product, as Gemma 3's module computes it.
+pub(crate) use crate::ggml_attention::candle_values as grouped_values;
 
 #[cfg(test)]
 mod tests {

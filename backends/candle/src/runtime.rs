@@ -62,9 +62,11 @@ pub(crate) struct Snapshot<S> {
 
 /// Sequences evaluated by earlier sessions, most recent first, at most `limit` of them.
 ///
-/// candle's caches can be continued but not cut back to a shorter prefix, so a session takes the longest kept
-/// sequence that is all a prefix of its prompt ([`PrefixReuse::continuing`]) and evaluates only the rest; a
-/// kept sequence carries its logits, so a prompt equal to one is evaluated no further. Cloning a state is
+/// candle-transformers' caches can be continued but not cut back to a shorter prefix, so a session takes the
+/// longest kept sequence that is all a prefix of its prompt ([`Snapshots::take_longest_prefix`]) and
+/// evaluates only the rest; a kept sequence carries its logits, so a prompt equal to one is evaluated no
+/// further. A state whose cache can be cut (this crate's llama module) takes the longest common prefix
+/// instead, as llama.cpp does ([`Snapshots::take_longest_common_prefix`]). Cloning a state is
 /// cheap (weights and cache tensors are reference-counted) and a clone is a snapshot: evaluating after it
 /// builds new cache tensors.
 pub(crate) struct Snapshots<S> {
@@ -98,6 +100,27 @@ impl<S: Clone> Snapshots<S> {
             if let Some(plan) = PrefixReuse::continuing(&snapshot.items, prompt)
                 && best.is_none_or(|(_, b)| plan.keep() > b.keep())
             {
+                best = Some((i, plan));
+            }
+        }
+        let (i, plan) = best?;
+        Some((plan, kept.remove(i)))
+    }
+
+    /// Takes out the kept sequence that shares the longest prefix with `prompt`, the most recent among
+    /// equals, with what of it to keep ([`PrefixReuse::plan`]: never the prompt's last item), for a state
+    /// whose cache can be cut back to that prefix. llama.cpp plans its one context the same way, so a
+    /// backend that cuts evaluates the same positions in the same batches as llama.cpp does. Cost: one
+    /// comparison per kept item.
+    pub(crate) fn take_longest_common_prefix(
+        &self,
+        prompt: &[PrefixItem],
+    ) -> Option<(PrefixReuse, Snapshot<S>)> {
+        let mut kept = self.kept.lock().ok()?;
+        let mut best: Option<(usize, PrefixReuse)> = None;
+        for (i, snapshot) in kept.iter().enumerate() {
+            let plan = PrefixReuse::plan(&snapshot.items, prompt);
+            if plan.keep() > 0 && best.is_none_or(|(_, b)| plan.keep() > b.keep()) {
                 best = Some((i, plan));
             }
         }
@@ -186,6 +209,39 @@ mod tests {
             (plan.keep(), plan.positions(), taken.state),
             (3, 3, "turn 1")
         );
+    }
+
+    #[test]
+    fn a_state_that_cuts_takes_the_longest_common_prefix_less_the_last_prompt_item() {
+        let store = Snapshots::with_limit(4);
+        store.keep(tokens(&[1, 2, 3]), &"prompt", &[]);
+        store.keep(tokens(&[1, 2, 3, 4, 5, 6]), &"generation", &[]);
+        store.keep(tokens(&[1, 2, 9]), &"other", &[]);
+        // The prompt re-tokenizes the reply: it shares 1..=4 with the generation.
+        let prompt = tokens(&[1, 2, 3, 4, 7, 8]);
+        let (plan, taken) = store.take_longest_common_prefix(&prompt).unwrap();
+        assert_eq!(
+            (plan.keep(), plan.positions(), taken.state),
+            (4, 4, "generation")
+        );
+        // A prompt equal to a kept sequence keeps all but its last item (evaluated again for its logits).
+        let (plan, taken) = store
+            .take_longest_common_prefix(&tokens(&[1, 2, 3]))
+            .unwrap();
+        assert_eq!(
+            (plan.keep(), taken.state),
+            (2, "other"),
+            "the most recent of equals"
+        );
+        let (plan, taken) = store
+            .take_longest_common_prefix(&tokens(&[1, 2, 3]))
+            .unwrap();
+        assert_eq!((plan.keep(), taken.state), (2, "prompt"));
+        assert!(
+            store.take_longest_common_prefix(&tokens(&[1])).is_none(),
+            "nothing to keep"
+        );
+        assert!(store.take_longest_common_prefix(&tokens(&[5, 6])).is_none());
     }
 
     #[test]

@@ -8,6 +8,9 @@
 //! The turns of one AmbRes dialogue extend each other (the previous prompt, the reply, the next user
 //! message), so turn 2 continues from turn 1's generation. Comparison is on token ids, so a continued
 //! sequence is exactly what a fresh evaluation computes (up to the summation order of batched evaluation).
+//! This crate's llama module can cut its cache back: it keeps the longest common prefix less the prompt's
+//! last token, as llama.cpp keeps its context, so both evaluate the same positions in the same batches
+//! (a reply that the next prompt tokenizes differently is cut where the tokens part).
 
 use std::sync::Arc;
 
@@ -63,7 +66,18 @@ impl CandleSession {
             )));
         }
         let items: Vec<Item> = prompt.iter().map(|&t| Item::Token(t)).collect();
-        let (weights, reused, logits) = match shared.snapshots.take_longest_prefix(&items) {
+        let taken = if shared.pristine.can_truncate() {
+            shared
+                .snapshots
+                .take_longest_common_prefix(&items)
+                .map(|(plan, mut kept)| {
+                    kept.state.truncate(plan.keep());
+                    (plan, kept)
+                })
+        } else {
+            shared.snapshots.take_longest_prefix(&items)
+        };
+        let (weights, reused, logits) = match taken {
             Some((plan, kept)) => (kept.state, plan.keep(), kept.logits),
             None => (shared.pristine.clone(), 0, Vec::new()),
         };

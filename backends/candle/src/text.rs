@@ -75,6 +75,20 @@ impl TextWeights {
         })
     }
 
+    /// Whether [`TextWeights::truncate`] can cut the KV cache back (this crate's llama module);
+    /// candle-transformers' modules can only continue theirs or start over.
+    pub(crate) fn can_truncate(&self) -> bool {
+        matches!(self, TextWeights::Llama(_))
+    }
+
+    /// Keeps the first `positions` positions of the KV cache, where [`TextWeights::can_truncate`]; a
+    /// no-op elsewhere.
+    pub(crate) fn truncate(&mut self, positions: usize) {
+        if let TextWeights::Llama(m) = self {
+            m.truncate(positions);
+        }
+    }
+
     /// Evaluates `tokens` at positions `position..` after what the cache holds and returns the logits of
     /// the last one.
     pub(crate) fn forward(
