@@ -154,7 +154,117 @@ fn first_step_logits_match_llama_cpp() {
     ))];
     let diff = first_step_difference(&turn1);
     eprintln!("largest first-step logit difference candle vs llama.cpp: {diff}");
-    assert!(diff < 1.0, "logits differ by {diff}");
+    if same_arithmetic() {
+        assert_eq!(
+            diff, 0.0,
+            "every float operation is ggml's: the logits are the same"
+        );
+    } else {
+        assert!(diff < 1.0, "logits differ by {diff}");
+    }
+}
+
+/// Whether candle's llama module and the linked llama.cpp compute the same arithmetic on this machine: the
+/// CPU has AVX2, FMA and F16C (candle's ports of ggml's vector code run) and llama.cpp was built to use
+/// AVX2 and FMA. Elsewhere the scalar paths agree with ggml's only within a few ulps, which the 8-bit
+/// rounding of activations amplifies.
+fn same_arithmetic() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let cpu = is_x86_feature_detected!("avx2")
+            && is_x86_feature_detected!("fma")
+            && is_x86_feature_detected!("f16c");
+        // SAFETY: plain queries of how ggml was built.
+        let built = unsafe {
+            llama_cpp_sys_2::ggml_cpu_has_avx2() != 0 && llama_cpp_sys_2::ggml_cpu_has_fma() != 0
+        };
+        cpu && built
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Asserts that two logit vectors are equal bit for bit.
+fn assert_same_logits(a: &[f32], b: &[f32], what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: vocabulary sizes");
+    if let Some(i) = (0..a.len()).find(|&i| a[i].to_bits() != b[i].to_bits()) {
+        panic!(
+            "{what}: logit {i} differs: candle {}, llama.cpp {}",
+            a[i], b[i]
+        );
+    }
+}
+
+#[test]
+fn sessions_keep_the_prefix_llama_cpp_keeps_and_compute_its_logits() {
+    let path = require_fixture!(SMOLLM2);
+    // Models of their own: the shared ones' caches hold what other tests evaluated.
+    let candle = CandleBuilder::new(path.clone())
+        .with_chat_template(LLAMA_CPP_CHATML)
+        .build()
+        .unwrap();
+    let llama = LlamaCppBuilder::new(path)
+        .with_threads(1)
+        .with_context_size(2048)
+        .with_kv_cache(KvCache::F32)
+        .with_flash_attention(FlashAttention::Disabled)
+        .build()
+        .unwrap();
+    let same = same_arithmetic();
+    let (scene, task) = ambres_test_support::tabletop::tasks().swap_remove(7);
+    let turn1 = vec![ambres_test_support::tabletop::first_message(&scene, &task)];
+    // A fresh prompt (one batch), then the same prompt again: both keep all but its last token and
+    // evaluate that one alone.
+    for round in [1, 2] {
+        let mut a = candle.start(&turn1).unwrap();
+        let mut b = llama.start(&turn1).unwrap();
+        let positions = b.reused_positions() + b.evaluated_positions();
+        let kept = if round == 1 { 0 } else { positions - 1 };
+        assert_eq!(
+            (a.reused_positions(), a.evaluated_positions()),
+            (kept, positions - kept),
+            "prompt {round}: candle's positions kept and evaluated"
+        );
+        assert_eq!(b.reused_positions(), kept, "prompt {round}: llama.cpp's");
+        if same {
+            assert_same_logits(
+                a.logits().unwrap(),
+                b.logits().unwrap(),
+                &format!("prompt {round}"),
+            );
+        }
+    }
+    let ground = ambres_test_support::tabletop::turn1(turn1.clone());
+    let (cv, lv) = (candle.clone().into_vlm(), llama.clone().into_vlm());
+    let (a1, b1) = (cv.generate(&ground).unwrap(), lv.generate(&ground).unwrap());
+    if same {
+        assert_eq!(a1.text(), b1.text(), "turn 1");
+    }
+    // Turn 2 re-tokenizes the reply: both cut the cache back where the tokens part.
+    let turn2 = ambres_test_support::tabletop::turn2(turn1, a1.text());
+    let messages = turn2.messages();
+    let mut a = candle.start(messages).unwrap();
+    let mut b = llama.start(messages).unwrap();
+    if a1.text() == b1.text() {
+        assert_eq!(
+            (a.reused_positions(), a.evaluated_positions()),
+            (b.reused_positions(), b.evaluated_positions()),
+            "turn 2: positions kept and evaluated"
+        );
+    }
+    assert!(
+        a.reused_positions() > a.evaluated_positions(),
+        "turn 2 keeps turn 1's prompt"
+    );
+    if same {
+        for step in 0..8 {
+            let (x, y) = (a.logits().unwrap().to_vec(), b.logits().unwrap().to_vec());
+            assert_same_logits(&x, &y, &format!("turn 2, step {step}"));
+            let next = argmax(&x) as u32;
+            a.accept(next).unwrap();
+            b.accept(next).unwrap();
+        }
+    }
 }
 
 /// Both backends on an F32 copy of the file, llama.cpp with an F32 KV cache and no flash attention: nothing
@@ -249,6 +359,13 @@ fn greedy_ambres_turns_match_llama_cpp_on_a_subset() {
             va["task_ambiguous"], vb["task_ambiguous"],
             "turn 2 of {task:?}"
         );
+        if same_arithmetic() {
+            assert_eq!(
+                a.text(),
+                b.text(),
+                "turn 2 of {task:?}, the same arithmetic"
+            );
+        }
     }
 }
 
