@@ -78,7 +78,7 @@ fn soft_max_row_with(
     let mut sum = 0f64;
     let mut i = 0;
     #[cfg(target_arch = "x86_64")]
-    if simd {
+    if simd && simd_available() {
         while i < n.min(grouped) {
             let mut group = [f32::NEG_INFINITY; LANES];
             let len = (n - i).min(LANES);
@@ -109,7 +109,7 @@ fn swiglu_row_with(simd: bool, gate: &[f32], up: &[f32], out: &mut [f32]) {
     assert!(gate.len() == out.len() && up.len() == out.len());
     let mut i = 0;
     #[cfg(target_arch = "x86_64")]
-    if simd {
+    if simd && simd_available() {
         while i + LANES <= out.len() {
             // SAFETY: AVX2 and FMA were detected; eight values at `i` in each slice.
             unsafe {
@@ -135,7 +135,7 @@ pub(crate) fn dot(x: &[f32], y: &[f32]) -> f32 {
 fn dot_with(simd: bool, x: &[f32], y: &[f32]) -> f32 {
     assert_eq!(x.len(), y.len());
     #[cfg(target_arch = "x86_64")]
-    if simd {
+    if simd && simd_available() {
         // SAFETY: AVX2 and FMA were detected; the slices have the same length.
         return unsafe { avx2::dot(x, y) };
     }
@@ -185,7 +185,7 @@ fn weighted_sum<'a>(
     out: &mut [f32],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if simd {
+    if simd && simd_available() {
         match order {
             // SAFETY: AVX2 and FMA were detected.
             Order::Tiled => unsafe { avx2::weighted_sum::<1>(weights, &row, weights.len(), out) },

@@ -67,7 +67,7 @@ pub(crate) fn prompt_items<I>(
     if marks != images.len() {
         return Err(Error::config(format!(
             "the rendered prompt holds {marks} {name} tokens for {} images (a message text may not \
-             contain `{text}`)",
+             contain the {name} token `{text}`)",
             images.len()
         )));
     }
@@ -385,6 +385,30 @@ mod tests {
             err.to_string().contains("an image without features"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn an_image_token_count_unlike_the_images_is_a_config_error() {
+        let observation = Arc::new(
+            Observation::new(image::RgbImage::from_pixel(2, 2, image::Rgb([9; 3]))).unwrap(),
+        );
+        let token = (7, "image", "<image>");
+        let encode = |_: &Observation| Ok(((), 3));
+        // One image token, one image: the token becomes an image item of the positions it fills.
+        let (items, encoded) = prompt_items(vec![1, 7, 2], &[&observation], token, encode).unwrap();
+        assert_eq!(positions_of(&items), 1 + 3 + 1);
+        assert_eq!(encoded.len(), 1);
+        // A message text that spells the token adds one: refused, naming the token.
+        let err = prompt_items(vec![1, 7, 7], &[&observation], token, encode).unwrap_err();
+        assert!(matches!(err, Error::Config { .. }), "{err:?}");
+        assert!(
+            err.to_string()
+                .contains("holds 2 image tokens for 1 images")
+                && err.to_string().contains("the image token `<image>`"),
+            "{err}"
+        );
+        let err = prompt_items(vec![1, 2], &[&observation], token, encode).unwrap_err();
+        assert!(err.to_string().contains("holds 0 image tokens"), "{err}");
     }
 
     #[test]

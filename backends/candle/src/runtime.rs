@@ -54,6 +54,7 @@ const KEPT_SEQUENCES: usize = 4;
 
 /// An evaluated sequence: its items, the model state holding it (a KV cache), and the logits after its last
 /// item.
+#[derive(Clone)]
 pub(crate) struct Snapshot<S> {
     pub(crate) items: Vec<PrefixItem>,
     pub(crate) state: S,
@@ -109,9 +110,10 @@ impl<S: Clone> Snapshots<S> {
 
     /// Takes out the kept sequence that shares the longest prefix with `prompt`, the most recent among
     /// equals, with what of it to keep ([`PrefixReuse::plan`]: never the prompt's last item), for a state
-    /// whose cache can be cut back to that prefix. llama.cpp plans its one context the same way, so a
-    /// backend that cuts evaluates the same positions in the same batches as llama.cpp does. Cost: one
-    /// comparison per kept item.
+    /// whose cache can be cut back to that prefix. llama.cpp plans its one context (its last sequence)
+    /// the same way, so where the most recent kept sequence shares the longest prefix, as in one dialogue
+    /// after another, a backend that cuts evaluates the same positions in the same batches as llama.cpp
+    /// does; where an older one shares more, it keeps more. Cost: one comparison per kept item.
     pub(crate) fn take_longest_common_prefix(
         &self,
         prompt: &[PrefixItem],
@@ -125,6 +127,11 @@ impl<S: Clone> Snapshots<S> {
             }
         }
         let (i, plan) = best?;
+        // A sequence the session cuts stays kept for the dialogue it came from (a clone is cheap, and
+        // the cut copies on write); one it continues whole is taken out, the session keeps its extension.
+        if plan.keep() < kept[i].items.len() {
+            return Some((plan, kept[i].clone()));
+        }
         Some((plan, kept.remove(i)))
     }
 
@@ -233,10 +240,13 @@ mod tests {
             (2, "other"),
             "the most recent of equals"
         );
+        // A sequence that is cut stays kept for its own dialogue; one continued whole is taken out.
+        assert_eq!(kept_states(&store), ["other", "generation", "prompt"]);
         let (plan, taken) = store
-            .take_longest_common_prefix(&tokens(&[1, 2, 3]))
+            .take_longest_common_prefix(&tokens(&[1, 2, 3, 4, 5, 6, 7]))
             .unwrap();
-        assert_eq!((plan.keep(), taken.state), (2, "prompt"));
+        assert_eq!((plan.keep(), taken.state), (6, "generation"));
+        assert_eq!(kept_states(&store), ["other", "prompt"]);
         assert!(
             store.take_longest_common_prefix(&tokens(&[1])).is_none(),
             "nothing to keep"
