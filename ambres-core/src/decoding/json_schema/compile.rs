@@ -10,7 +10,7 @@ use super::keywords::unsupported;
 use super::literal;
 use super::literal::json_eq;
 use super::normalize::{Bound, Branch, Norm, SRef, TypeSet};
-use super::resolve::Document;
+use super::resolve::{Document, Resource};
 use super::strings::{self, CHAR};
 use super::{SchemaOptions, formats, numbers, pattern};
 use crate::decoding::Whitespace;
@@ -40,7 +40,51 @@ pub(super) struct Compiler<'a> {
     /// `patternProperties` patterns translated so far → the regex of the quoted keys and its checker
     /// (`None`: no string matches the pattern).
     pub key_patterns: HashMap<String, Option<(String, Regex)>>,
+    /// Conjunctions with a `$ref`-only subschema compiled so far → their regex and what compiling them
+    /// counted (see [`Compiler::compile_conj`]): a `$ref` target used in many places is compiled once per
+    /// context.
+    conjs: HashMap<Vec<ConjPart<'a>>, Compiled>,
+    /// The deepest `nesting` reached so far (reset around each cached compilation).
+    peak_nesting: usize,
 }
+
+/// One subschema of a conjunction, as far as its regex depends on it: for an object holding only a `$ref`
+/// (and annotations), its resolved target instead of the object itself (whose pointer appears in errors
+/// alone, and errors are not cached); the `$ref` targets expanded on the way (recursion limits and cycles
+/// depend on them) and where the structural level starts.
+#[derive(PartialEq, Eq, Hash)]
+struct ConjPart<'a> {
+    via_ref: bool,
+    value: *const Value,
+    pointer: String,
+    resource: *const Resource<'a>,
+    negated: Option<&'static str>,
+    chain: Rc<Vec<String>>,
+    level_start: usize,
+}
+
+/// A cached conjunction's regex, with the work compiling it counted, so that a hit counts the same
+/// (`max_schema_nodes`, the recursion-limit flag, the nesting bound) as compiling it again.
+struct Compiled {
+    regex: Option<String>,
+    nodes: usize,
+    pruned: bool,
+    /// Nesting levels it went below the level it started at.
+    depth: usize,
+}
+
+/// Keywords beside a `$ref` that leave its object's regex that of the target (annotations only).
+const REF_ANNOTATIONS: &[&str] = &[
+    "$ref",
+    "$comment",
+    "title",
+    "description",
+    "default",
+    "examples",
+    "deprecated",
+    "readOnly",
+    "writeOnly",
+];
 
 /// A numeric range by its bounds' values: (fractions allowed, (lower, exclusive)…, (upper, exclusive)…).
 type NumberKey = (bool, Vec<(String, bool)>, Vec<(String, bool)>);
@@ -113,12 +157,19 @@ impl<'a> Compiler<'a> {
             any_values: Vec::new(),
             numbers: HashMap::new(),
             key_patterns: HashMap::new(),
+            conjs: HashMap::new(),
+            peak_nesting: 0,
         })
     }
 
     /// Counts one unit of work against `max_schema_nodes`.
     pub fn tick(&mut self) -> Result<()> {
-        self.nodes += 1;
+        self.ticks(1)
+    }
+
+    /// Counts `n` units of work against `max_schema_nodes`.
+    fn ticks(&mut self, n: usize) -> Result<()> {
+        self.nodes += n;
         if self.nodes > self.options.max_schema_nodes {
             return Err(Error::LimitExceeded {
                 limit: "max_schema_nodes",
@@ -143,6 +194,7 @@ impl<'a> Compiler<'a> {
             });
         }
         self.nesting += 1;
+        self.peak_nesting = self.peak_nesting.max(self.nesting);
         let out = f(self);
         self.nesting -= 1;
         out
@@ -211,8 +263,83 @@ impl<'a> Compiler<'a> {
     }
 
     /// The regex of values satisfying every schema of `conj` (empty: any value); `None` when none does.
+    /// Conjunctions with a `$ref`-only subschema are compiled once per [`ConjPart`]s.
     pub fn compile_conj(&mut self, conj: &[SRef<'a>]) -> Result<Option<String>> {
-        self.nested(|this| this.compile_conj_here(conj))
+        let Some(key) = self.conj_key(conj) else {
+            return self.nested(|this| this.compile_conj_here(conj));
+        };
+        if let Some(hit) = self.conjs.get(&key)
+            && self.nesting + hit.depth <= MAX_NESTING
+        {
+            let (regex, nodes) = (hit.regex.clone(), hit.nodes);
+            self.pruned |= hit.pruned;
+            self.ticks(nodes)?;
+            return Ok(regex);
+        }
+        let (nodes, pruned, peak, nesting) =
+            (self.nodes, self.pruned, self.peak_nesting, self.nesting);
+        self.pruned = false;
+        self.peak_nesting = nesting;
+        let out = self.nested(|this| this.compile_conj_here(conj));
+        let compiled = Compiled {
+            regex: None,
+            nodes: self.nodes - nodes,
+            pruned: self.pruned,
+            depth: self.peak_nesting - nesting,
+        };
+        self.pruned |= pruned;
+        self.peak_nesting = self.peak_nesting.max(peak);
+        let regex = out?;
+        self.conjs.insert(
+            key,
+            Compiled {
+                regex: regex.clone(),
+                ..compiled
+            },
+        );
+        Ok(regex)
+    }
+
+    /// The cache key of `conj`, when one of its subschemas is an object of a `$ref` alone (and
+    /// annotations) that resolves; `None` otherwise (compiled without the cache).
+    fn conj_key(&self, conj: &[SRef<'a>]) -> Option<Vec<ConjPart<'a>>> {
+        let mut via_any_ref = false;
+        let mut key = Vec::with_capacity(conj.len());
+        for s in conj {
+            let target = match s.value {
+                Value::Object(map) if s.negated.is_none() => map
+                    .get("$ref")
+                    .and_then(Value::as_str)
+                    .filter(|_| map.keys().all(|k| REF_ANNOTATIONS.contains(&k.as_str())))
+                    .and_then(|reference| {
+                        self.doc.resolve(reference, &s.resource, &s.pointer).ok()
+                    }),
+                _ => None,
+            };
+            let part = match target {
+                Some(target) => ConjPart {
+                    via_ref: true,
+                    value: target.value,
+                    pointer: target.pointer,
+                    resource: Rc::as_ptr(&target.resource),
+                    negated: None,
+                    chain: Rc::clone(&s.chain),
+                    level_start: s.level_start,
+                },
+                None => ConjPart {
+                    via_ref: false,
+                    value: s.value,
+                    pointer: s.pointer.clone(),
+                    resource: Rc::as_ptr(&s.resource),
+                    negated: s.negated,
+                    chain: Rc::clone(&s.chain),
+                    level_start: s.level_start,
+                },
+            };
+            via_any_ref |= part.via_ref;
+            key.push(part);
+        }
+        via_any_ref.then_some(key)
     }
 
     fn compile_conj_here(&mut self, conj: &[SRef<'a>]) -> Result<Option<String>> {

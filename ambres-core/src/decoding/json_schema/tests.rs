@@ -1724,3 +1724,112 @@ fn one_of_proofs_in_context_are_exact_against_the_oracle() {
         "",
     );
 }
+
+/// `schema` with every `{"$ref": …}` object given a no-op `minLength: 0` beside it, which keeps it out of
+/// the compiler's cache of `$ref`-only subschemas (and leaves its regex as it was).
+fn uncached(schema: &serde_json::Value) -> serde_json::Value {
+    match schema {
+        serde_json::Value::Object(map) => {
+            let mut out: serde_json::Map<String, serde_json::Value> =
+                map.iter().map(|(k, v)| (k.clone(), uncached(v))).collect();
+            if map.len() == 1 && map.contains_key("$ref") {
+                out.insert("minLength".to_string(), json!(0));
+            }
+            serde_json::Value::Object(out)
+        }
+        serde_json::Value::Array(items) => {
+            serde_json::Value::Array(items.iter().map(uncached).collect())
+        }
+        other => other.clone(),
+    }
+}
+
+#[test]
+fn a_ref_used_many_times_compiles_as_its_inlined_copies() {
+    let point = json!({
+        "type": "object",
+        "properties": {"x": {"type": "integer", "minimum": 3}, "tag": {"type": "string", "maxLength": 4}},
+        "required": ["x"]
+    });
+    let with_refs = json!({
+        "type": "object",
+        "properties": {
+            "a": {"$ref": "#/$defs/point"},
+            "b": {"$ref": "#/$defs/point", "description": "the same"},
+            "c": {"type": "array", "items": {"$ref": "#/$defs/point"}},
+            "d": {"type": "object", "additionalProperties": {"$ref": "#/$defs/point"}}
+        },
+        "$defs": {"point": point}
+    });
+    let inlined = json!({
+        "type": "object",
+        "properties": {
+            "a": point,
+            "b": point,
+            "c": {"type": "array", "items": point},
+            "d": {"type": "object", "additionalProperties": point}
+        }
+    });
+    let options = SchemaOptions::default();
+    let cached = schema_to_regex(&with_refs, &options).unwrap();
+    assert_eq!(cached, schema_to_regex(&inlined, &options).unwrap());
+    assert_eq!(
+        cached,
+        schema_to_regex(&uncached(&with_refs), &options).unwrap()
+    );
+}
+
+#[test]
+fn a_recursive_ref_used_many_times_compiles_and_counts_as_without_the_cache() {
+    // A tree whose node is used from several places, at every recursion depth.
+    let schema = json!({
+        "$defs": {
+            "node": {
+                "anyOf": [
+                    {"type": "string"},
+                    {
+                        "type": "object",
+                        "properties": {"left": {"$ref": "#/$defs/node"}, "right": {"$ref": "#/$defs/node"}},
+                        "additionalProperties": {"$ref": "#/$defs/node"}
+                    },
+                    {"type": "array", "items": {"$ref": "#/$defs/node"}}
+                ]
+            }
+        },
+        "type": "object",
+        "properties": {"one": {"$ref": "#/$defs/node"}, "two": {"$ref": "#/$defs/node"}}
+    });
+    let plain = uncached(&schema);
+    for depth in [1, 2, 3] {
+        let options = SchemaOptions::default().with_max_recursion_depth(depth);
+        let expected = schema_to_regex(&plain, &options).unwrap();
+        assert_eq!(
+            schema_to_regex(&schema, &options).unwrap(),
+            expected,
+            "depth {depth}"
+        );
+        // The least `max_schema_nodes` that compiles it is the same with the cache.
+        let compiles = |s: &serde_json::Value, nodes: usize| {
+            schema_to_regex(s, &options.clone().with_max_schema_nodes(nodes)).is_ok()
+        };
+        let mut least = 1;
+        while !compiles(&plain, least) {
+            least *= 2;
+        }
+        let (mut lo, mut hi) = (least / 2, least);
+        while hi - lo > 1 {
+            let mid = (lo + hi) / 2;
+            if compiles(&plain, mid) {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        assert!(compiles(&schema, hi), "depth {depth}: {hi} nodes");
+        assert!(
+            !compiles(&schema, hi - 1),
+            "depth {depth}: {} nodes",
+            hi - 1
+        );
+    }
+}
