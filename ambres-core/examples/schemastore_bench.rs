@@ -9,7 +9,7 @@
 //! on a visited one, the index memory after the walks, and the three compile-time blow-ups of issue 14.
 //!
 //! Run: `cargo run --release -p ambres-bench --example schemastore_bench` (`-- --stride N` for one schema
-//! in N, `-- --blow-ups` for the blow-ups alone, `-- --refusals` for schema → regex alone with each refusal's error, `-- --first-masks` for the time to
+//! in N, `-- --blow-ups` for the blow-ups alone, `-- --refusals` for schema → regex alone with each refusal's error, `-- --regex NAME` for that schema's regex, `-- --first-masks` for the time to
 //! first mask alone, by phase, with the slowest schemas, `-- --first-masks --only NAME` for one schema, `-- --first-masks --band 40 60 --repeat 20` to build the schemas between two percentiles again and again, for a profile). Needs `bash scripts/fixtures.sh` (tokenizer, converted instances) and the corpus at
 //! `../shared/schemastore`; llguidance comes from `$AMBRES_CACHE/llguidance-venv` (`python3 -m venv` it and
 //! `pip install llguidance`), skipped when absent. Labels are the `jsonschema` crate's.
