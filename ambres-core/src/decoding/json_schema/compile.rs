@@ -50,8 +50,9 @@ pub(super) struct Compiler<'a> {
 
 /// One subschema of a conjunction, as far as its regex depends on it: for an object holding only a `$ref`
 /// (and annotations), its resolved target instead of the object itself (whose pointer appears in errors
-/// alone, and errors are not cached); the `$ref` targets expanded on the way (recursion limits and cycles
-/// depend on them) and where the structural level starts.
+/// alone, and errors are not cached); the `$ref` targets expanded on the way, as the normaliser reads them:
+/// how many times each (the recursion limit), and which since the structural level started (cycles), so
+/// that the same targets expanded in another order are the same context.
 #[derive(PartialEq, Eq, Hash)]
 struct ConjPart<'a> {
     via_ref: bool,
@@ -59,8 +60,22 @@ struct ConjPart<'a> {
     pointer: String,
     resource: *const Resource<'a>,
     negated: Option<&'static str>,
-    chain: Rc<Vec<String>>,
-    level_start: usize,
+    /// The expanded targets, sorted (a multiset).
+    expanded: Vec<String>,
+    /// Those expanded on the current structural level, sorted, without repeats.
+    on_level: Vec<String>,
+}
+
+impl ConjPart<'_> {
+    /// The expanded-target context of `s`.
+    fn context(s: &SRef<'_>) -> (Vec<String>, Vec<String>) {
+        let mut expanded = Vec::clone(&s.chain);
+        expanded.sort_unstable();
+        let mut on_level = s.chain[s.level_start..].to_vec();
+        on_level.sort_unstable();
+        on_level.dedup();
+        (expanded, on_level)
+    }
 }
 
 /// A cached conjunction's regex, with the work compiling it counted, so that a hit counts the same
@@ -316,6 +331,7 @@ impl<'a> Compiler<'a> {
                     }),
                 _ => None,
             };
+            let (expanded, on_level) = ConjPart::context(s);
             let part = match target {
                 Some(target) => ConjPart {
                     via_ref: true,
@@ -323,8 +339,8 @@ impl<'a> Compiler<'a> {
                     pointer: target.pointer,
                     resource: Rc::as_ptr(&target.resource),
                     negated: None,
-                    chain: Rc::clone(&s.chain),
-                    level_start: s.level_start,
+                    expanded,
+                    on_level,
                 },
                 None => ConjPart {
                     via_ref: false,
@@ -332,8 +348,8 @@ impl<'a> Compiler<'a> {
                     pointer: s.pointer.clone(),
                     resource: Rc::as_ptr(&s.resource),
                     negated: s.negated,
-                    chain: Rc::clone(&s.chain),
-                    level_start: s.level_start,
+                    expanded,
+                    on_level,
                 },
             };
             via_any_ref |= part.via_ref;
