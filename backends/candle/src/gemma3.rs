@@ -8,7 +8,8 @@
 //!
 //! This module follows the published architecture: embeddings scaled by √d; per layer RMS norms before and
 //! after attention and feed-forward; queries and keys RMS-normed per head, NeoX rotary positions (base
-//! `rope.freq_base` on the global layers, 10,000 on the sliding ones); every sixth layer global, the others
+//! `rope.freq_base` on the global layers, `rope.freq_base_swa` or else 10,000 on the sliding ones, as
+//! llama.cpp reads them); every sixth layer global, the others
 //! attending to the last `attention.sliding_window` positions; grouped-query attention scaled by 1/√head;
 //! a GELU-gated feed-forward; the output layer tied to the embeddings when the GGUF has no `output.weight`.
 //! A zero `block_count` or `attention.sliding_window`, and an unreadable `output.weight` or
@@ -16,13 +17,17 @@
 //! unsupported ([`refuse_unsupported`]): this module loads Gemma 3 270M and 1B.
 //! The embedding table stays quantized (rows dequantized on lookup, as llama.cpp does).
 //! Norm weights are used as stored (GGUF conversion already adds Gemma's 1 to them).
+//!
+//! On the CPU the operations before each quantized product are computed in ggml's arithmetic, bit for bit
+//! ([`crate::ggml_ops`]: norms, the rotary positions with llama.cpp's angle tables, the GELU gate; the
+//! products themselves in [`crate::kernels`]), because both backends round each product's input to 8 bits.
 
 use std::path::Path;
 
-use crate::ggml_ops::RmsNorm;
+use crate::ggml_ops::{RmsNorm, geglu};
 use ambres_core::Error;
 use candle_core::quantized::{QMatMul, gguf_file};
-use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
+use candle_core::{Device, IndexOp, Module, Result, Tensor};
 
 use crate::gguf::{Hyperparameters, embeddings_and_output};
 use crate::kernels::QLinear;
@@ -30,7 +35,7 @@ use crate::kv_cache::{KvCache, check_positions};
 
 /// Every `SLIDING_WINDOW_PATTERN`-th layer attends globally (Gemma 3; llama.cpp uses the same).
 const SLIDING_WINDOW_PATTERN: usize = 6;
-/// Rotary base of the sliding-window layers.
+/// Rotary base of the sliding-window layers when the GGUF has no `gemma3.rope.freq_base_swa`.
 const LOCAL_ROPE_BASE: f32 = 10_000.0;
 /// Rotary base of the global layers when the GGUF has no `gemma3.rope.freq_base`.
 const DEFAULT_GLOBAL_ROPE_BASE: f32 = 1_000_000.0;
@@ -62,7 +67,7 @@ pub(crate) fn refuse_unsupported(
     Ok(())
 }
 
-/// Sine and cosine tables of one rotary base, for positions `0..max_positions`.
+/// Cosine and sine tables of one rotary base, for positions `0..max_positions` (ggml's angles).
 #[derive(Clone, Debug)]
 struct Rotary {
     cos: Tensor,
@@ -71,26 +76,17 @@ struct Rotary {
 
 impl Rotary {
     fn new(head_dim: usize, base: f32, max_positions: usize, device: &Device) -> Result<Self> {
-        let inverse: Vec<f32> = (0..head_dim / 2)
-            .map(|i| 1.0 / base.powf(2.0 * i as f32 / head_dim as f32))
-            .collect();
-        let inverse = Tensor::from_vec(inverse, (1, head_dim / 2), device)?;
-        let positions = Tensor::arange(0u32, max_positions as u32, device)?
-            .to_dtype(DType::F32)?
-            .reshape((max_positions, 1))?;
-        let angles = positions.matmul(&inverse)?;
-        Ok(Rotary {
-            cos: angles.cos()?,
-            sin: angles.sin()?,
-        })
+        let (cos, sin) = crate::llama::rotary_tables(head_dim, base, max_positions, device)?;
+        Ok(Rotary { cos, sin })
     }
 
-    /// `x` (batch, heads, length, head_dim) rotated for positions `position..position + length`.
+    /// `x` (batch, heads, length, head_dim) rotated for positions `position..position + length`, on the
+    /// two halves of each head (NeoX).
     fn apply(&self, x: &Tensor, position: usize) -> Result<Tensor> {
         let length = x.dim(2)?;
         let cos = self.cos.narrow(0, position, length)?;
         let sin = self.sin.narrow(0, position, length)?;
-        candle_nn::rotary_emb::rope(&x.contiguous()?, &cos, &sin)
+        crate::ggml_ops::rope_halves(&x.contiguous()?, &cos, &sin)
     }
 }
 
@@ -151,6 +147,7 @@ impl Gemma3 {
         let window = key.usize("attention.sliding_window")?;
         // Absent: Gemma 3's global base; present, it must be a number.
         let global_base = key.f32_or("rope.freq_base", DEFAULT_GLOBAL_ROPE_BASE)?;
+        let local_base = key.f32_or("rope.freq_base_swa", LOCAL_ROPE_BASE)?;
         if blocks == 0 {
             candle_core::bail!("`gemma3.block_count` is 0: the model has no layers");
         }
@@ -170,7 +167,7 @@ impl Gemma3 {
         }
         let tensor = |name: &str, reader: &mut R| content.tensor(reader, name, device);
         let global = Rotary::new(head_dim, global_base, max_positions, device)?;
-        let local = Rotary::new(head_dim, LOCAL_ROPE_BASE, max_positions, device)?;
+        let local = Rotary::new(head_dim, local_base, max_positions, device)?;
         let (embeddings, output) = embeddings_and_output(content, reader, device)?;
         let norm = RmsNorm::from_qtensor(tensor("output_norm.weight", reader)?, eps)?;
         let mut layers = Vec::with_capacity(blocks);
@@ -203,7 +200,8 @@ impl Gemma3 {
         }
         Ok(Gemma3 {
             embeddings,
-            embedding_scale: (width as f64).sqrt(),
+            // √width in f32, as llama.cpp's `sqrtf(n_embd)`.
+            embedding_scale: f64::from((width as f32).sqrt()),
             layers,
             norm,
             output,
@@ -236,7 +234,7 @@ impl Gemma3 {
             )?;
             x = (x + layer.post_attn_norm.forward(&attended)?)?;
             let h = layer.ffn_norm.forward(&x)?;
-            let gated = (layer.gate.forward(&h)?.gelu()? * layer.up.forward(&h)?)?;
+            let gated = geglu(&layer.gate.forward(&h)?, &layer.up.forward(&h)?)?;
             x = (x + layer.post_ffn_norm.forward(&layer.down.forward(&gated)?)?)?;
         }
         let last = x.i((.., length - 1, ..))?;
@@ -307,6 +305,7 @@ impl Layer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::DType;
 
     fn layer_window(window: Option<usize>) -> Layer {
         // Only `window` matters for the mask.
@@ -552,5 +551,24 @@ mod tests {
         // Frequencies 1 and 1/10 for head size 4, base 100.
         assert!((cos[2][0] - 2f32.cos()).abs() < 1e-6);
         assert!((sin[2][1] - 0.2f32.sin()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_rotation_pairs_each_half_of_a_head() {
+        // Head size 4, position 1, base 100: pair 0 is elements (0, 2) at angle 1, pair 1 (1, 3) at 1/10.
+        let r = Rotary::new(4, 100.0, 2, &Device::Cpu).unwrap();
+        let x = Tensor::new(&[[[[0f32; 4], [1.0, 0.0, 0.0, 1.0]]]], &Device::Cpu).unwrap();
+        let y = r
+            .apply(&x, 0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let (c0, s0, c1, s1) = (1f32.cos(), 1f32.sin(), 0.1f32.cos(), 0.1f32.sin());
+        let expected = [0.0, 0.0, 0.0, 0.0, c0, -s1, s0, c1];
+        for (a, b) in y.iter().zip(expected) {
+            assert!((a - b).abs() < 1e-6, "{y:?}");
+        }
     }
 }

@@ -12,15 +12,27 @@
 //!   llama.cpp's build of `rope_ext` computes (GCC contracts the C expression; checked against it by the
 //!   tests). candle-nn's `rope_i` rounds both products.
 //!
+//! - [`rope_halves`]: the same over the two halves of each head (ggml's NeoX mode, Gemma 3): element `k`
+//!   pairs with `k + dim / 2`. candle-nn's `rope` rounds both products too.
+//!
 //! - [`swiglu`]: the gated feed-forward's `silu(gate) · up`, ggml's `swiglu_split`
 //!   ([`ggml_vec::swiglu_row`]: its vectorised exponential). candle-nn's `silu` times `up` differs in the
 //!   last bits on about a quarter of the values.
+//!
+//! - [`geglu`]: GELU (tanh approximation) of the gate times the up projection, as ggml's `geglu_split`
+//!   computes it on the CPU (`GGML_GELU_FP16`): a gate of at most −10 gives 0, one of at least 10 gives
+//!   `gate · up`, any other is rounded to f16 and looked up in a table of `f16(gelu(v))` for every f16 `v`,
+//!   widened and multiplied by `up`. The table is computed here once (64 Ki values) with ggml's formula
+//!   `0.5 · v · (1 + tanh(√(2/π) · v · (1 + 0.044715 · v²)))` in f32, `1 + 0.044715 · v · v` fused as GCC
+//!   contracts it, `tanh` from the C library as ggml's. candle's `gelu` computes the formula on the f32
+//!   gate, which differs from the table's f16 steps by up to about 1e-3 relative.
 //!
 //! Other devices and dtypes use candle's operation. The attention's float operations are in
 //! `ggml_attention.rs`.
 
 use candle_core::quantized::QTensor;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use half::f16;
 
 use crate::ggml_vec;
 
@@ -61,6 +73,20 @@ pub(crate) fn rope_interleaved(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result
     if !x.device().is_cpu() || x.dtype() != DType::F32 {
         return candle_nn::rotary_emb::rope_i(x, cos, sin);
     }
+    rope(x, cos, sin, false)
+}
+
+/// Rotary positions on the halves of `x` (batch, heads, length, dim): element `k` with `k + dim / 2`,
+/// with `cos` and `sin` (length, dim / 2), in ggml's arithmetic on the CPU (candle-nn's `rope` elsewhere).
+pub(crate) fn rope_halves(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    if !x.device().is_cpu() || x.dtype() != DType::F32 {
+        return candle_nn::rotary_emb::rope(x, cos, sin);
+    }
+    rope(x, cos, sin, true)
+}
+
+/// [`rope_interleaved`] (`halves` false) or [`rope_halves`] on the CPU in f32.
+fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor, halves: bool) -> Result<Tensor> {
     let (batch, heads, length, dim) = x.dims4()?;
     let pairs = dim / 2;
     if dim % 2 != 0 || cos.dims() != [length, pairs] || sin.dims() != [length, pairs] {
@@ -85,9 +111,14 @@ pub(crate) fn rope_interleaved(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result
         let at = row % length * pairs;
         let (c, s) = (&cos[at..at + pairs], &sin[at..at + pairs]);
         for k in 0..pairs {
-            let (x0, x1) = (src[2 * k], src[2 * k + 1]);
-            dst[2 * k] = x0.mul_add(c[k], -(x1 * s[k]));
-            dst[2 * k + 1] = x0.mul_add(s[k], x1 * c[k]);
+            let (i0, i1) = if halves {
+                (k, k + pairs)
+            } else {
+                (2 * k, 2 * k + 1)
+            };
+            let (x0, x1) = (src[i0], src[i1]);
+            dst[i0] = x0.mul_add(c[k], -(x1 * s[k]));
+            dst[i1] = x0.mul_add(s[k], x1 * c[k]);
         }
     }
     Tensor::from_vec(out, (batch, heads, length, dim), x.device())
@@ -155,6 +186,58 @@ impl CustomOp2 for SwigluOp {
         }
         Ok((CpuStorage::F32(out), gate_layout.shape().clone()))
     }
+}
+
+/// `gelu(gate) · up` for tensors of the same shape, in ggml's arithmetic on the CPU (f32; candle's `gelu`
+/// times `up` elsewhere).
+pub(crate) fn geglu(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    if !gate.device().is_cpu() || gate.dtype() != DType::F32 || up.dtype() != DType::F32 {
+        return gate.gelu()? * up;
+    }
+    if gate.shape() != up.shape() {
+        candle_core::bail!(
+            "geglu: gate {:?} and up {:?} differ in shape",
+            gate.shape(),
+            up.shape()
+        )
+    }
+    let (g, u) = (
+        gate.flatten_all()?.to_vec1::<f32>()?,
+        up.flatten_all()?.to_vec1::<f32>()?,
+    );
+    let table = gelu_table();
+    let out: Vec<f32> = g
+        .iter()
+        .zip(&u)
+        .map(|(&x, &up)| {
+            if x <= -10.0 {
+                0.0
+            } else if x >= 10.0 {
+                x * up
+            } else {
+                table[usize::from(f16::from_f32(x).to_bits())] * up
+            }
+        })
+        .collect();
+    Tensor::from_vec(out, gate.shape(), gate.device())
+}
+
+/// ggml's GELU (tanh approximation) of one f32, as its CPU code evaluates it (see the module header).
+fn gelu_f32(v: f32) -> f32 {
+    const SQRT_2_OVER_PI: f32 = 0.797_884_560_802_865_4;
+    const COEF_A: f32 = 0.044_715;
+    let inner = (COEF_A * v).mul_add(v, 1.0);
+    0.5 * v * (1.0 + (SQRT_2_OVER_PI * v * inner).tanh())
+}
+
+/// `f16(gelu(v))` widened to f32, for every f16 `v` by its bits (ggml's `ggml_table_gelu_f16`).
+fn gelu_table() -> &'static [f32] {
+    static TABLE: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        (0..=u16::MAX)
+            .map(|bits| f16::from_f32(gelu_f32(f16::from_bits(bits).to_f32())).to_f32())
+            .collect()
+    })
 }
 
 /// The CPU operation behind [`RmsNorm`].
@@ -289,9 +372,14 @@ mod tests {
         }
     }
 
-    /// ggml's `rope_ext` in its normal mode (adjacent pairs), positions `0..length`, on `x` laid out as
-    /// (length, heads, dim).
-    fn ggml_rope(x: &[f32], heads: usize, length: usize, dim: usize, base: f32) -> Vec<f32> {
+    /// ggml's `rope_ext` in `mode` (0: normal, adjacent pairs; 2: NeoX, halves), positions `0..length`, on
+    /// `x` laid out as (length, heads, dim).
+    fn ggml_rope(
+        x: &[f32],
+        (heads, length, dim): (usize, usize, usize),
+        base: f32,
+        mode: i32,
+    ) -> Vec<f32> {
         use llama_cpp_sys_2 as sys;
         // SAFETY: a private ggml context sized for the tensors and the graph; each tensor written within
         // its size before the graph runs; freed at the end.
@@ -322,7 +410,7 @@ mod tests {
                 positions,
                 std::ptr::null_mut(),
                 dim as i32,
-                0,
+                mode,
                 8192,
                 base,
                 1.0,
@@ -356,7 +444,7 @@ mod tests {
                 .unwrap()
                 .to_vec1::<f32>()
                 .unwrap();
-            let theirs = ggml_rope(&x, heads, length, dim, base);
+            let theirs = ggml_rope(&x, (heads, length, dim), base, 0);
             for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
                 assert_eq!(
                     a.to_bits(),
@@ -440,6 +528,153 @@ mod tests {
             Tensor::zeros((3, 2), DType::F32, &device).unwrap(),
         );
         assert!(swiglu(&a, &b).is_err(), "shapes differ");
+    }
+
+    #[test]
+    fn rotary_halves_equal_ggmls_neox_mode_bit_for_bit() {
+        let device = Device::Cpu;
+        // Gemma 3 270M's head size with its two bases (4 query heads), and a small one.
+        for (heads, length, dim, base) in [
+            (4, 40, 256, 10_000f32),
+            (4, 40, 256, 1_000_000.0),
+            (3, 7, 8, 10_000.0),
+        ] {
+            let x = values(heads * length * dim, 9, 3.0);
+            let (cos, sin) = crate::llama::rotary_tables(dim, base, length, &device).unwrap();
+            let input = Tensor::from_vec(x.clone(), (1, length, heads, dim), &device)
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap();
+            let ours = rope_halves(&input, &cos, &sin)
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let theirs = ggml_rope(&x, (heads, length, dim), base, 2);
+            for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+                assert_eq!(
+                    a.to_bits(),
+                    b.to_bits(),
+                    "{dim}/{base}: value {i}: ours {a}, ggml {b}"
+                );
+            }
+            // candle-nn's rope on the same tables rounds its products: not always the same bits.
+            let candle = candle_nn::rotary_emb::rope(&input, &cos, &sin)
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let differing = candle.iter().zip(&theirs).filter(|(a, b)| a != b).count();
+            eprintln!("{dim}/{base}: candle-nn's rope differs from ggml's on {differing} values");
+        }
+        let x = Tensor::zeros((1, 1, 3, 8), DType::F32, &device).unwrap();
+        let (cos, sin) = crate::llama::rotary_tables(8, 10_000.0, 2, &device).unwrap();
+        assert!(
+            rope_halves(&x, &cos, &sin).is_err(),
+            "tables for 2 positions, 3 given"
+        );
+    }
+
+    /// ggml's `geglu_split(gate, up)` on one CPU thread.
+    fn ggml_geglu(gate: &[f32], up: &[f32]) -> Vec<f32> {
+        use llama_cpp_sys_2 as sys;
+        let n = gate.len();
+        // SAFETY: a private ggml context sized for the tensors and the graph; each tensor written within
+        // its size before the graph runs; freed by `compute`.
+        unsafe {
+            sys::ggml_cpu_init();
+            let ctx = sys::ggml_init(sys::ggml_init_params {
+                mem_size: 16 * n + (1 << 20),
+                mem_buffer: std::ptr::null_mut(),
+                no_alloc: false,
+            });
+            assert!(!ctx.is_null());
+            let a = sys::ggml_new_tensor_1d(ctx, sys::GGML_TYPE_F32, n as i64);
+            let b = sys::ggml_new_tensor_1d(ctx, sys::GGML_TYPE_F32, n as i64);
+            std::ptr::copy_nonoverlapping(gate.as_ptr(), sys::ggml_get_data_f32(a), n);
+            std::ptr::copy_nonoverlapping(up.as_ptr(), sys::ggml_get_data_f32(b), n);
+            compute(ctx, sys::ggml_geglu_split(ctx, a, b), n)
+        }
+    }
+
+    fn geglu_values(gate: &[f32], up: &[f32]) -> Vec<f32> {
+        let device = Device::Cpu;
+        let (rows, width) = (2, gate.len() / 2);
+        geglu(
+            &Tensor::from_vec(gate.to_vec(), (rows, width), &device).unwrap(),
+            &Tensor::from_vec(up.to_vec(), (rows, width), &device).unwrap(),
+        )
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+    }
+
+    #[test]
+    fn geglu_equals_ggmls_bit_for_bit() {
+        // Every f16 value as a gate (the whole table, up = 1), then seeded gates and ups around and past
+        // the table's ends (±10).
+        let mut gate: Vec<f32> = (0..=u16::MAX)
+            .map(|bits| f16::from_bits(bits).to_f32())
+            .filter(|v| v.is_finite())
+            .collect();
+        gate.truncate(gate.len() / 2 * 2);
+        let ones = vec![1f32; gate.len()];
+        let mut gate2 = values(8192, 21, 12.0);
+        gate2.extend([-10.0, 10.0, -10.000001, 9.999999, -9.99, 10.5, 0.0, -0.0]);
+        let up2 = values(gate2.len(), 22, 3.0);
+        for (gate, up) in [(&gate, &ones), (&gate2, &up2)] {
+            let ours = geglu_values(gate, up);
+            let theirs = ggml_geglu(gate, up);
+            for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+                assert_eq!(
+                    a.to_bits(),
+                    b.to_bits(),
+                    "gate {}, up {}: ours {a}, ggml {b}",
+                    gate[i],
+                    up[i]
+                );
+            }
+        }
+        // candle's gelu on the f32 gate: close to the table, not equal.
+        let device = Device::Cpu;
+        let candle = (Tensor::from_vec(gate2.clone(), gate2.len(), &device)
+            .unwrap()
+            .gelu()
+            .unwrap()
+            * Tensor::from_vec(up2.clone(), up2.len(), &device).unwrap())
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+        let ours = geglu_values(&gate2, &up2);
+        let differing = candle.iter().zip(&ours).filter(|(a, b)| a != b).count();
+        eprintln!(
+            "candle's gelu · up differs from ggml's geglu on {differing} of {} values",
+            ours.len()
+        );
+        for (a, b) in candle.iter().zip(&ours) {
+            assert!(
+                (a - b).abs() <= 2e-3 * (1.0 + b.abs()),
+                "candle {a}, ours {b}"
+            );
+        }
+    }
+
+    #[test]
+    fn geglu_refuses_different_shapes() {
+        let device = Device::Cpu;
+        let gate = Tensor::zeros((2, 4), DType::F32, &device).unwrap();
+        let up = Tensor::zeros((2, 3), DType::F32, &device).unwrap();
+        assert!(geglu(&gate, &up).is_err());
     }
 
     #[test]

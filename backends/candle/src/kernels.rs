@@ -1,7 +1,9 @@
 //! Quantized matrix products for the GGUF formats that decide most of a decoding step on x86: Q4_1
 //! (every layer of SmolLM2-135M Q4_1), Q5_0 (the query, key and feed-forward gate/up weights of Gemma 3
-//! 270M Q4_K_M) and Q8_0 (both models' output layer). candle 0.11.1 multiplies Q4_1 and Q5_0 with scalar
-//! code on x86; profiling SmolLM2 through candle put most of a decoding step in `BlockQ4_1::vec_dot_unopt`.
+//! 270M Q4_K_M), Q8_0 (both models' output layer) and the K-quants Q4_K and Q6_K (Gemma 3's attention
+//! output and feed-forward down projections, in [`k_quants`]). candle 0.11.1 multiplies Q4_1 and Q5_0 with
+//! scalar code on x86; profiling SmolLM2 through candle put most of a decoding step in
+//! `BlockQ4_1::vec_dot_unopt`.
 //!
 //! [`QLinear`] computes `x · Wᵀ` in the arithmetic of ggml's AVX2 code (the CPU backend of llama.cpp, and
 //! llamafile's tinyBLAS, which follows the same per-output arithmetic for Q5_0 and Q8_0), bit for bit:
@@ -12,6 +14,8 @@
 //!   `4k..4k + 4` of each block and accumulates `fma(d_w · d_x, dot, lane)` block after block; the lanes are
 //!   then summed as ggml sums them (`(l_k + l_{k+4})`, pairs, last pair), and for Q4_1 a separately
 //!   accumulated `Σ fma(m_w, s_x)` is added.
+//!
+//! The K-quants follow their own arithmetic (256-value super-blocks, Q8_K activations): see [`k_quants`].
 //!
 //! Why the same arithmetic and not just a fast one: both backends round every quantized product's input to
 //! 8 bits, and that rounding turns a difference in the last bit of an input into a difference of one unit
@@ -33,6 +37,10 @@ use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
 use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Module, Result, Shape, Tensor};
 use half::f16;
 
+mod k_quants;
+
+use k_quants::{KFormat, SUPER_BLOCK};
+
 /// Values per quantization block (Q4_1, Q5_0, Q8_0, Q8_1).
 const BLOCK: usize = 32;
 /// Output columns one work item computes together.
@@ -43,6 +51,47 @@ const LANES: usize = 8;
 /// The weight formats [`QLinear`] computes itself.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Format {
+    /// 32-value blocks.
+    Blocks(BlockFormat),
+    /// 256-value super-blocks ([`k_quants`]).
+    K(KFormat),
+}
+
+impl Format {
+    /// The format of `dtype` weights with `rows` rows, when this module computes it. Q4_K only with a row
+    /// count that is a multiple of 8: llama.cpp repacks those and multiplies them in the arithmetic
+    /// [`k_quants`] follows, the others in another (`vec_dot_q4_K_q8_K`), left to candle here.
+    fn of(dtype: GgmlDType, rows: usize) -> Option<Self> {
+        match dtype {
+            GgmlDType::Q4_1 => Some(Format::Blocks(BlockFormat::Q4_1)),
+            GgmlDType::Q5_0 => Some(Format::Blocks(BlockFormat::Q5_0)),
+            GgmlDType::Q8_0 => Some(Format::Blocks(BlockFormat::Q8_0)),
+            GgmlDType::Q4K if rows.is_multiple_of(8) => Some(Format::K(KFormat::Q4K)),
+            GgmlDType::Q6K => Some(Format::K(KFormat::Q6K)),
+            _ => None,
+        }
+    }
+
+    /// Values of one block.
+    fn block_values(self) -> usize {
+        match self {
+            Format::Blocks(_) => BLOCK,
+            Format::K(_) => SUPER_BLOCK,
+        }
+    }
+
+    /// Bytes of one block.
+    fn block_bytes(self) -> usize {
+        match self {
+            Format::Blocks(f) => f.block_bytes(),
+            Format::K(f) => f.block_bytes(),
+        }
+    }
+}
+
+/// The formats of 32-value blocks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum BlockFormat {
     /// `d: f16, m: f16, qs: [u8; 16]`: value = d · nibble + m; activations in Q8_1.
     Q4_1,
     /// `d: f16, qh: [u8; 4], qs: [u8; 16]`: value = d · (nibble | fifth bit << 4 − 16); activations in Q8_0.
@@ -52,28 +101,19 @@ enum Format {
     Q8_0,
 }
 
-impl Format {
-    fn of(dtype: GgmlDType) -> Option<Self> {
-        match dtype {
-            GgmlDType::Q4_1 => Some(Format::Q4_1),
-            GgmlDType::Q5_0 => Some(Format::Q5_0),
-            GgmlDType::Q8_0 => Some(Format::Q8_0),
-            _ => None,
-        }
-    }
-
+impl BlockFormat {
     /// Bytes of one block.
     fn block_bytes(self) -> usize {
         match self {
-            Format::Q4_1 => 20,
-            Format::Q5_0 => 22,
-            Format::Q8_0 => 34,
+            BlockFormat::Q4_1 => 20,
+            BlockFormat::Q5_0 => 22,
+            BlockFormat::Q8_0 => 34,
         }
     }
 
     /// The activations' format carries `s = d · Σq` (Q8_1).
     fn with_sums(self) -> bool {
-        self == Format::Q4_1
+        self == BlockFormat::Q4_1
     }
 }
 
@@ -112,12 +152,12 @@ impl QLinear {
 
     /// The same over shared weights (an output layer tied to the embedding table).
     pub(crate) fn from_arc(weights: Arc<QTensor>) -> Result<Self> {
-        if let Some(format) = Format::of(weights.dtype())
+        if let Ok((rows, columns)) = weights.shape().dims2()
+            && let Some(format) = Format::of(weights.dtype(), rows)
             && matches!(weights.device(), Device::Cpu)
             && simd_available()
         {
-            let (rows, columns) = weights.shape().dims2()?;
-            if columns.is_multiple_of(BLOCK) && columns > 0 && rows > 0 {
+            if columns.is_multiple_of(format.block_values()) && columns > 0 && rows > 0 {
                 return Ok(QLinear::Simd(SimdWeights {
                     weights,
                     format,
@@ -141,7 +181,7 @@ impl Module for QLinear {
     }
 }
 
-/// Q4_1, Q5_0 or Q8_0 weights (out × in, row-major blocks as stored in the GGUF) for this module's
+/// Weights in one of the [`Format`]s (out × in, row-major blocks as stored in the GGUF) for this module's
 /// kernels.
 #[derive(Clone, Debug)]
 pub(crate) struct SimdWeights {
@@ -149,7 +189,7 @@ pub(crate) struct SimdWeights {
     format: Format,
     /// Rows of the weight matrix: output features.
     outputs: usize,
-    /// Columns of the weight matrix: input features, a multiple of [`BLOCK`].
+    /// Columns of the weight matrix: input features, a multiple of the format's block.
     inputs: usize,
 }
 
@@ -211,8 +251,7 @@ fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32], s: &mut [f32], with_
 impl SimdWeights {
     /// `rows` rows of output (`outputs` wide) for `rows` activation rows, into `out`.
     fn product(&self, x: &[f32], rows: usize, out: &mut [f32]) -> Result<()> {
-        let blocks = self.inputs / BLOCK;
-        let acts = Activations::quantize(x, blocks, self.format.with_sums());
+        let blocks = self.inputs / self.format.block_values();
         let data = self.weights.data()?;
         let bytes: &[u8] = &data;
         let row_bytes = blocks * self.format.block_bytes();
@@ -223,38 +262,87 @@ impl SimdWeights {
                 self.outputs * row_bytes
             );
         }
-        let n = self.outputs;
-        let groups = n / COLUMNS;
-        let out_addr = out.as_mut_ptr() as usize;
-        let format = self.format;
-        let group = |g: usize| {
-            let col = g * COLUMNS;
-            for row in 0..rows {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: `simd_available()` held when these weights were built (AVX2, FMA, F16C); the
-                // weight rows `col..col + 4` and the activation row exist (checked above).
-                let values = unsafe { avx2::columns4(format, bytes, row_bytes, col, &acts, row) };
-                #[cfg(not(target_arch = "x86_64"))]
-                let values: [f32; COLUMNS] = std::array::from_fn(|c| {
-                    let start = (col + c) * row_bytes;
-                    reference_dot(format, &bytes[start..start + row_bytes], &acts, row)
-                });
-                // SAFETY: each (row, column) of `out` is written by exactly one work item (columns
-                // `col..col + 4` belong to group `g` alone), and `out` holds `rows · n` values.
-                unsafe {
-                    let dst = (out_addr as *mut f32).add(row * n + col);
-                    std::ptr::copy_nonoverlapping(values.as_ptr(), dst, COLUMNS);
-                }
+        let weight_row = |col: usize| &bytes[col * row_bytes..(col + 1) * row_bytes];
+        match self.format {
+            Format::Blocks(format) => {
+                let acts = Activations::quantize(x, blocks, format.with_sums());
+                for_each_output(
+                    self.outputs,
+                    rows,
+                    out,
+                    |col, row| {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: `simd_available()` held when these weights were built (AVX2, FMA,
+                        // F16C); the weight rows `col..col + 4` and the activation row exist (checked
+                        // above).
+                        let values =
+                            unsafe { avx2::columns4(format, bytes, row_bytes, col, &acts, row) };
+                        #[cfg(not(target_arch = "x86_64"))]
+                        let values = std::array::from_fn(|c| {
+                            reference_dot(format, weight_row(col + c), &acts, row)
+                        });
+                        values
+                    },
+                    |col, row| reference_dot(format, weight_row(col), &acts, row),
+                );
             }
-        };
-        candle_core::utils::barrier_pool().execute_chunked(groups, |range| range.for_each(group));
-        for col in groups * COLUMNS..n {
-            let weights = &bytes[col * row_bytes..(col + 1) * row_bytes];
-            for row in 0..rows {
-                out[row * n + col] = reference_dot(format, weights, &acts, row);
+            Format::K(format) => {
+                let acts = k_quants::quantize(x, blocks, format);
+                for_each_output(
+                    self.outputs,
+                    rows,
+                    out,
+                    |col, row| {
+                        std::array::from_fn(|c| {
+                            #[cfg(target_arch = "x86_64")]
+                            // SAFETY: `simd_available()` held when these weights were built.
+                            let value = unsafe {
+                                k_quants::avx2::dot(format, weight_row(col + c), &acts, row)
+                            };
+                            #[cfg(not(target_arch = "x86_64"))]
+                            let value =
+                                k_quants::reference_dot(format, weight_row(col + c), &acts, row);
+                            value
+                        })
+                    },
+                    |col, row| k_quants::reference_dot(format, weight_row(col), &acts, row),
+                );
             }
         }
         Ok(())
+    }
+}
+
+/// Fills `out` (`rows` rows of `outputs` values): groups of four columns on candle's CPU thread pool with
+/// `group(col, row)` (values `col..col + 4` of row `row`), the columns past the last group with
+/// `single(col, row)`.
+fn for_each_output(
+    outputs: usize,
+    rows: usize,
+    out: &mut [f32],
+    group: impl Fn(usize, usize) -> [f32; COLUMNS] + Sync,
+    single: impl Fn(usize, usize) -> f32,
+) {
+    assert!(out.len() >= rows * outputs);
+    let groups = outputs / COLUMNS;
+    let out_addr = out.as_mut_ptr() as usize;
+    let work = |g: usize| {
+        let col = g * COLUMNS;
+        for row in 0..rows {
+            let values = group(col, row);
+            // SAFETY: each (row, column) of `out` is written by exactly one work item (columns
+            // `col..col + 4` belong to group `g` alone), and `out` holds `rows · outputs` values.
+            unsafe {
+                let dst = (out_addr as *mut f32).add(row * outputs + col);
+                std::ptr::copy_nonoverlapping(values.as_ptr(), dst, COLUMNS);
+            }
+        }
+    };
+    candle_core::utils::barrier_pool().execute_chunked(groups, |range| range.for_each(work));
+    for col in groups * COLUMNS..outputs {
+        for row in 0..rows {
+            out[row * outputs + col] = single(col, row);
+        }
     }
 }
 
@@ -293,14 +381,14 @@ impl CustomOp1 for SimdWeights {
 
 /// The 32 values of a weight block as integers (the scale aside): Q4_1's nibbles (the offset `m` aside),
 /// Q5_0's five-bit values minus 16, Q8_0's bytes.
-fn block_values(format: Format, block: &[u8]) -> [i32; BLOCK] {
+fn block_values(format: BlockFormat, block: &[u8]) -> [i32; BLOCK] {
     let half = BLOCK / 2;
     match format {
-        Format::Q4_1 => std::array::from_fn(|i| {
+        BlockFormat::Q4_1 => std::array::from_fn(|i| {
             let byte = block[4 + i % half];
             i32::from(if i < half { byte & 0x0F } else { byte >> 4 })
         }),
-        Format::Q5_0 => {
+        BlockFormat::Q5_0 => {
             let qh = u32::from_le_bytes([block[2], block[3], block[4], block[5]]);
             std::array::from_fn(|i| {
                 let byte = block[6 + i % half];
@@ -308,7 +396,7 @@ fn block_values(format: Format, block: &[u8]) -> [i32; BLOCK] {
                 (i32::from(nibble) | (((qh >> i) & 1) << 4) as i32) - 16
             })
         }
-        Format::Q8_0 => std::array::from_fn(|i| i32::from(block[2 + i] as i8)),
+        BlockFormat::Q8_0 => std::array::from_fn(|i| i32::from(block[2 + i] as i8)),
     }
 }
 
@@ -316,7 +404,7 @@ fn block_values(format: Format, block: &[u8]) -> [i32; BLOCK] {
 /// blocks from the start) with activation row `row`. Eight f32 lanes, lane `k` accumulating
 /// `fma(d_w · d_x, Σ elements 4k..4k + 4, lane)` block after block; the lanes summed as ggml's
 /// `hsum_float_8` sums them; for Q4_1 plus `Σ fma(m_w, s_x)`, accumulated on its own.
-fn reference_dot(format: Format, weights: &[u8], acts: &Activations, row: usize) -> f32 {
+fn reference_dot(format: BlockFormat, weights: &[u8], acts: &Activations, row: usize) -> f32 {
     let bb = format.block_bytes();
     let half = |b: &[u8]| f16::from_le_bytes([b[0], b[1]]).to_f32();
     let mut lanes = [0f32; LANES];
@@ -331,23 +419,28 @@ fn reference_dot(format: Format, weights: &[u8], acts: &Activations, row: usize)
             let dot: i32 = (4 * k..4 * k + 4).map(|i| w[i] * i32::from(y[i])).sum();
             *lane = scale.mul_add(dot as f32, *lane);
         }
-        if format == Format::Q4_1 {
+        if format == BlockFormat::Q4_1 {
             offsets = half(&block[2..4]).mul_add(acts.s[a], offsets);
         }
     }
-    let quads: [f32; 4] = std::array::from_fn(|k| lanes[k + 4] + lanes[k]);
-    let sum = (quads[0] + quads[2]) + (quads[1] + quads[3]);
+    let sum = hsum_lanes(lanes);
     match format {
-        Format::Q4_1 => sum + offsets,
-        Format::Q5_0 | Format::Q8_0 => sum,
+        BlockFormat::Q4_1 => sum + offsets,
+        BlockFormat::Q5_0 | BlockFormat::Q8_0 => sum,
     }
+}
+
+/// The sum of eight f32 lanes in the order of ggml's `hsum_float_8`: `(l_k + l_{k+4})`, then pairs.
+fn hsum_lanes(lanes: [f32; LANES]) -> f32 {
+    let quads: [f32; 4] = std::array::from_fn(|k| lanes[k + 4] + lanes[k]);
+    (quads[0] + quads[2]) + (quads[1] + quads[3])
 }
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{Activations, BLOCK, COLUMNS, Format};
+    use super::{Activations, BLOCK, BlockFormat, COLUMNS};
 
     /// The 32 four-bit values of a block's `qs` as bytes, in element order (low nibbles are elements
     /// 0–15, high nibbles 16–31).
@@ -395,7 +488,7 @@ pub(crate) mod avx2 {
     /// holds row `row`.
     #[target_feature(enable = "avx2,fma,f16c")]
     pub(super) unsafe fn columns4(
-        format: Format,
+        format: BlockFormat,
         weights: &[u8],
         row_bytes: usize,
         col: usize,
@@ -410,18 +503,18 @@ pub(crate) mod avx2 {
         unsafe {
             let weights = weights.as_ptr().add(col * row_bytes);
             match format {
-                Format::Q4_1 => columns4_of::<Q4_1>(weights, row_bytes, acts, row),
-                Format::Q5_0 => columns4_of::<Q5_0>(weights, row_bytes, acts, row),
+                BlockFormat::Q4_1 => columns4_of::<Q4_1>(weights, row_bytes, acts, row),
+                BlockFormat::Q5_0 => columns4_of::<Q5_0>(weights, row_bytes, acts, row),
                 // One row after the other: the output layers (Gemma 3's 262,144 rows) stream their
                 // weights, and one row at a time reads them in order.
-                Format::Q8_0 => std::array::from_fn(|c| {
+                BlockFormat::Q8_0 => std::array::from_fn(|c| {
                     q8_0_row(weights.wrapping_add(c * row_bytes), acts, row)
                 }),
             }
         }
     }
 
-    /// [`Format`] as a constant, so that each format's loop is compiled on its own.
+    /// [`BlockFormat`] as a constant, so that each format's loop is compiled on its own.
     const Q4_1: u8 = 0;
     const Q5_0: u8 = 1;
 
@@ -585,13 +678,13 @@ mod tests {
     use super::*;
 
     /// Seeded values in about [-2, 2] (a small linear congruential generator).
-    fn values(n: usize, seed: u64) -> Vec<f32> {
+    pub(super) fn values(n: usize, seed: u64) -> Vec<f32> {
         crate::test_util::scaled_values(n, seed, 2.0)
     }
 
     /// Activations with the edge cases of the 8-bit rounding: a zero block, a block of one large value,
     /// and a block whose values land exactly halfway between two integers (max 127: multiplier 1).
-    fn activations(rows: usize, inputs: usize) -> Vec<f32> {
+    pub(super) fn activations(rows: usize, inputs: usize) -> Vec<f32> {
         let mut x = values(rows * inputs, 11);
         x[..BLOCK].fill(0.0);
         if x.len() >= 3 * BLOCK {
@@ -607,10 +700,10 @@ mod tests {
 
     /// ggml's own functions for a weight format, from the llama.cpp build linked into the tests: its
     /// activation quantizer, the activations' block size and its dot product.
-    struct Ggml {
-        quantize: unsafe extern "C" fn(*const f32, *mut std::ffi::c_void, i64),
-        act_block_bytes: usize,
-        dot: unsafe extern "C" fn(
+    pub(super) struct Ggml {
+        pub(super) quantize: unsafe extern "C" fn(*const f32, *mut std::ffi::c_void, i64),
+        pub(super) act_block_bytes: usize,
+        pub(super) dot: unsafe extern "C" fn(
             std::ffi::c_int,
             *mut f32,
             usize,
@@ -623,12 +716,19 @@ mod tests {
     }
 
     impl Ggml {
-        fn of(format: Format) -> Self {
+        pub(super) fn of(format: Format) -> Self {
             use llama_cpp_sys_2 as sys;
             let (weight, acts, act_block_bytes) = match format {
-                Format::Q4_1 => (sys::GGML_TYPE_Q4_1, sys::GGML_TYPE_Q8_1, 36),
-                Format::Q5_0 => (sys::GGML_TYPE_Q5_0, sys::GGML_TYPE_Q8_0, 34),
-                Format::Q8_0 => (sys::GGML_TYPE_Q8_0, sys::GGML_TYPE_Q8_0, 34),
+                Format::Blocks(BlockFormat::Q4_1) => (sys::GGML_TYPE_Q4_1, sys::GGML_TYPE_Q8_1, 36),
+                Format::Blocks(BlockFormat::Q5_0) => (sys::GGML_TYPE_Q5_0, sys::GGML_TYPE_Q8_0, 34),
+                Format::Blocks(BlockFormat::Q8_0) => (sys::GGML_TYPE_Q8_0, sys::GGML_TYPE_Q8_0, 34),
+                // block_q8_K: d: f32, qs: [i8; 256], bsums: [i16; 16].
+                Format::K(k_quants::KFormat::Q4K) => {
+                    (sys::GGML_TYPE_Q4_K, sys::GGML_TYPE_Q8_K, 292)
+                }
+                Format::K(k_quants::KFormat::Q6K) => {
+                    (sys::GGML_TYPE_Q6_K, sys::GGML_TYPE_Q8_K, 292)
+                }
             };
             // SAFETY: `ggml_cpu_init` may be called more than once; the traits are static tables.
             unsafe {
@@ -648,7 +748,7 @@ mod tests {
         }
 
         /// Whether ggml was built with the instructions whose arithmetic this module follows.
-        fn follows_avx2() -> bool {
+        pub(super) fn follows_avx2() -> bool {
             use llama_cpp_sys_2 as sys;
             // SAFETY: plain queries of ggml's build.
             unsafe {
@@ -661,8 +761,16 @@ mod tests {
 
     /// Our product and ggml's on the same weights (quantized by candle, in GGUF's layout) and
     /// activations: the quantized activations and every output equal bit for bit.
+    /// The 32-value block format of `dtype`.
+    fn block_format(dtype: GgmlDType) -> BlockFormat {
+        match Format::of(dtype, 8) {
+            Some(Format::Blocks(format)) => format,
+            other => panic!("{dtype:?} is {other:?}"),
+        }
+    }
+
     fn compare_with_ggml(dtype: GgmlDType, outputs: usize, inputs: usize, rows: usize) {
-        let format = Format::of(dtype).unwrap();
+        let format = block_format(dtype);
         let device = Device::Cpu;
         let w = Tensor::from_vec(values(outputs * inputs, 7), (outputs, inputs), &device).unwrap();
         let q = QTensor::quantize(&w, dtype).unwrap();
@@ -674,7 +782,7 @@ mod tests {
             "{dtype:?} uses our kernel"
         );
         let x = activations(rows, inputs);
-        let ggml = Ggml::of(format);
+        let ggml = Ggml::of(Format::Blocks(format));
         let blocks = inputs / BLOCK;
         let mut acts = vec![0u8; rows * blocks * ggml.act_block_bytes];
         // SAFETY: `acts` holds the quantized blocks of all rows.
@@ -761,7 +869,7 @@ mod tests {
     #[test]
     fn products_equal_the_scalar_reference_bit_for_bit() {
         for dtype in [GgmlDType::Q4_1, GgmlDType::Q5_0, GgmlDType::Q8_0] {
-            let format = Format::of(dtype).unwrap();
+            let format = block_format(dtype);
             for (outputs, inputs, rows) in SHAPES {
                 let w =
                     Tensor::from_vec(values(outputs * inputs, 3), (outputs, inputs), &Device::Cpu)
@@ -863,9 +971,12 @@ mod tests {
 
     #[test]
     fn other_formats_use_candles_product() {
-        let w = Tensor::from_vec(values(256 * 32, 1), (32, 256), &Device::Cpu).unwrap();
-        let layer = QLinear::from_qtensor(QTensor::quantize(&w, GgmlDType::Q4K).unwrap()).unwrap();
-        assert!(matches!(layer, QLinear::Candle(_)));
+        // Q5_K, and Q4_K with a row count llama.cpp does not repack (30).
+        for (dtype, rows) in [(GgmlDType::Q5K, 32), (GgmlDType::Q4K, 30)] {
+            let w = Tensor::from_vec(values(256 * rows, 1), (rows, 256), &Device::Cpu).unwrap();
+            let layer = QLinear::from_qtensor(QTensor::quantize(&w, dtype).unwrap()).unwrap();
+            assert!(matches!(layer, QLinear::Candle(_)), "{dtype:?} x {rows}");
+        }
     }
 
     #[test]
