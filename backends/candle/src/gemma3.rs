@@ -20,10 +20,13 @@
 //!
 //! On the CPU the operations before each quantized product are computed in ggml's arithmetic, bit for bit
 //! ([`crate::ggml_ops`]: norms, the rotary positions with llama.cpp's angle tables, the GELU gate; the
-//! products themselves in [`crate::kernels`]), because both backends round each product's input to 8 bits.
+//! products themselves in [`crate::kernels`], the attention in [`crate::ggml_attention`]: `q · kᵀ`, the
+//! softmax with its sliding-window or causal mask, the weighted values), because both backends round each
+//! product's input to 8 bits.
 
 use std::path::Path;
 
+use crate::ggml_attention;
 use crate::ggml_ops::{RmsNorm, geglu};
 use ambres_core::Error;
 use candle_core::quantized::{QMatMul, gguf_file};
@@ -271,15 +274,19 @@ impl Layer {
         }
         let (k, v) = (self.keys.append(&k)?, self.values.append(&v)?);
         let keys = position + length;
-        let scores = crate::llama::grouped_scores(&q, &k, kv_heads)?;
         let windowed = self.window.is_some_and(|w| keys > w);
-        let scores = if length > 1 || windowed {
-            scores.broadcast_add(&self.mask(length, position, device)?)?
+        let mask = if length > 1 || windowed {
+            Some(self.mask(length, position, device)?)
         } else {
-            scores
+            None
         };
-        let weights = candle_nn::ops::softmax_last_dim(&scores)?;
-        let out = crate::llama::grouped_values(&weights, &v)?
+        // llama.cpp scales the queries by 1 / √head (`f_attention_scale`, in f32) before `q · kᵀ` and
+        // gives the softmax a scale of 1; the scale is a power of two for Gemma 3 270M and 1B (head 256),
+        // so scaling inside the softmax gives the same bits.
+        let scale = 1.0 / (head_dim as f32).sqrt();
+        let scores = ggml_attention::scores(&q, &k)?;
+        let weights = ggml_attention::soft_max(&scores, mask.as_ref(), scale)?;
+        let out = ggml_attention::weighted_values(&weights, &v)?
             .transpose(1, 2)?
             .reshape((batch, length, heads * head_dim))?;
         self.o.forward(&out)

@@ -266,7 +266,8 @@ impl Layer {
 
 /// Attention scores `q · kᵀ / √head_dim` (batch, heads, length, keys) with candle's product
 /// ([`ggml_attention::candle_scores`]: grouped-query attention without repeating the cache per query
-/// head), as Gemma 3's module computes them; this module uses [`ggml_attention::scores`].
+/// head), for the test of the grouping below; this module and Gemma 3's use [`ggml_attention::scores`].
+#[cfg(test)]
 pub(crate) fn grouped_scores(q: &Tensor, k: &Tensor, kv_heads: usize) -> Result<Tensor> {
     if k.dim(1)? != kv_heads {
         candle_core::bail!("keys {:?} do not have {kv_heads} heads", k.shape())
@@ -274,7 +275,8 @@ pub(crate) fn grouped_scores(q: &Tensor, k: &Tensor, kv_heads: usize) -> Result<
     ggml_attention::candle_scores(q, k)? / (q.dim(3)? as f64).sqrt()
 }
 
-/// `weights · v` with candle's product, as Gemma 3's module computes it.
+/// `weights · v` with candle's product, for the same test.
+#[cfg(test)]
 pub(crate) use crate::ggml_attention::candle_values as grouped_values;
 
 #[cfg(test)]
