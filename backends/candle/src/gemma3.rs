@@ -228,20 +228,37 @@ impl Gemma3 {
         let device = tokens.device();
         let embedded = self.embeddings.embedding(&tokens.flatten_all()?)?;
         let mut x = (embedded.reshape((batch, length, ()))? * self.embedding_scale)?;
-        for layer in &mut self.layers {
-            let attended = layer.attention(
+        let blocks = self.layers.len();
+        for (i, layer) in self.layers.iter_mut().enumerate() {
+            let mut attended = layer.attention(
                 &layer.attn_norm.forward(&x)?,
                 position,
                 (self.heads, self.kv_heads, self.head_dim),
                 device,
             )?;
+            if i + 1 == blocks && length > 1 {
+                // As llama.cpp's graph: the last layer goes on with the last position only, after its
+                // attention output. Its feed-forward products then take one row, which K-quant products
+                // sum in another order than a batch's rows (`kernels.rs`).
+                attended = attended.narrow(1, length - 1, 1)?;
+                x = x.narrow(1, length - 1, 1)?;
+            }
             x = (x + layer.post_attn_norm.forward(&attended)?)?;
             let h = layer.ffn_norm.forward(&x)?;
             let gated = geglu(&layer.gate.forward(&h)?, &layer.up.forward(&h)?)?;
             x = (x + layer.post_ffn_norm.forward(&layer.down.forward(&gated)?)?)?;
         }
-        let last = x.i((.., length - 1, ..))?;
+        let last = x.i((.., x.dim(1)? - 1, ..))?;
         self.output.forward(&self.norm.forward(&last)?)
+    }
+
+    /// Keeps the first `positions` positions of every layer's KV cache (all of them when it holds fewer),
+    /// so the next forward pass continues after them, as llama.cpp cuts its context.
+    pub(crate) fn truncate(&mut self, positions: usize) {
+        for layer in &mut self.layers {
+            layer.keys.truncate(positions);
+            layer.values.truncate(positions);
+        }
     }
 }
 
