@@ -224,7 +224,8 @@ pub(crate) fn geglu(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
 
 /// ggml's GELU (tanh approximation) of one f32, as its CPU code evaluates it (see the module header).
 fn gelu_f32(v: f32) -> f32 {
-    const SQRT_2_OVER_PI: f32 = 0.797_884_560_802_865_4;
+    // √(2/π) as f32 (ggml writes it with more digits; the same f32).
+    const SQRT_2_OVER_PI: f32 = 0.797_884_6;
     const COEF_A: f32 = 0.044_715;
     let inner = (COEF_A * v).mul_add(v, 1.0);
     0.5 * v * (1.0 + (SQRT_2_OVER_PI * v * inner).tanh())

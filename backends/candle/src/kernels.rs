@@ -156,15 +156,16 @@ impl QLinear {
             && let Some(format) = Format::of(weights.dtype(), rows)
             && matches!(weights.device(), Device::Cpu)
             && simd_available()
+            && columns.is_multiple_of(format.block_values())
+            && columns > 0
+            && rows > 0
         {
-            if columns.is_multiple_of(format.block_values()) && columns > 0 && rows > 0 {
-                return Ok(QLinear::Simd(SimdWeights {
-                    weights,
-                    format,
-                    outputs: rows,
-                    inputs: columns,
-                }));
-            }
+            return Ok(QLinear::Simd(SimdWeights {
+                weights,
+                format,
+                outputs: rows,
+                inputs: columns,
+            }));
         }
         Ok(QLinear::Candle(QMatMul::from_arc(weights)?))
     }

@@ -8,9 +8,9 @@
 //! The turns of one AmbRes dialogue extend each other (the previous prompt, the reply, the next user
 //! message), so turn 2 continues from turn 1's generation. Comparison is on token ids, so a continued
 //! sequence is exactly what a fresh evaluation computes (up to the summation order of batched evaluation).
-//! This crate's llama and Gemma 3 modules can cut their caches back: they keep the longest common prefix
-//! less the prompt's last token, as llama.cpp keeps its context, so both evaluate the same positions in
-//! the same batches (a reply that the next prompt tokenizes differently is cut where the tokens part).
+//! This crate's llama module can cut its cache back: it keeps the longest common prefix less the prompt's
+//! last token, as llama.cpp keeps its context, so both evaluate the same positions in the same batches
+//! (a reply that the next prompt tokenizes differently is cut where the tokens part).
 
 use std::sync::Arc;
 
