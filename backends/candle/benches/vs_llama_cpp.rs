@@ -233,7 +233,8 @@ fn main() {
     println!("threads: candle {threads}, llama.cpp {threads}");
     let (rss0, _) = memory_mib();
     let candle_builder = || {
-        let mut builder = CandleBuilder::new(&args.model);
+        // Cut kept sequences as llama.cpp does, so both evaluate the same positions in the same batches.
+        let mut builder = CandleBuilder::new(&args.model).with_cut_kv_cache(true);
         if args.chatml {
             builder = builder.with_chat_template(LLAMA_CPP_CHATML);
         }

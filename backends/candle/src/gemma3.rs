@@ -251,6 +251,15 @@ impl Gemma3 {
         let last = x.i((.., x.dim(1)? - 1, ..))?;
         self.output.forward(&self.norm.forward(&last)?)
     }
+
+    /// Keeps the first `positions` positions of every layer's KV cache (all of them when it holds fewer),
+    /// so the next forward pass continues after them, as llama.cpp cuts its context.
+    pub(crate) fn truncate(&mut self, positions: usize) {
+        for layer in &mut self.layers {
+            layer.keys.truncate(positions);
+            layer.values.truncate(positions);
+        }
+    }
 }
 
 impl Layer {

@@ -44,6 +44,7 @@ pub struct CandleBuilder {
     context_size: usize,
     batch_size: usize,
     reuse_kv_cache: bool,
+    cut_kv_cache: bool,
     device: Device,
     lora: Option<PathBuf>,
 }
@@ -58,6 +59,7 @@ impl CandleBuilder {
             context_size: DEFAULT_CONTEXT_SIZE,
             batch_size: DEFAULT_BATCH_SIZE,
             reuse_kv_cache: true,
+            cut_kv_cache: false,
             device: Device::Cpu,
             lora: None,
         }
@@ -113,6 +115,23 @@ impl CandleBuilder {
     /// prefix of its prompt (the turns of one dialogue). Default `true`.
     pub fn with_reuse_kv_cache(mut self, reuse: bool) -> Self {
         self.reuse_kv_cache = reuse;
+        self
+    }
+
+    /// Whether a session may also start from a kept sequence that shares only a prefix with its prompt,
+    /// cutting the KV cache back to the longest common prefix less the prompt's last token, as llama.cpp
+    /// keeps its context (this crate's llama and Gemma 3 modules; candle-transformers' modules cannot cut
+    /// and continue whole kept sequences only). Default `false`.
+    ///
+    /// With it, a session evaluates the same positions in the same batches as the llama.cpp backend (the
+    /// parity bench and tests set it: on a CPU where both run ggml's arithmetic the logits are then the
+    /// same bit for bit) and dialogues that share a beginning reuse more of it. Without it, a prompt is
+    /// evaluated fresh or after a kept sequence that is all its prefix, and a prompt equal to a kept one
+    /// takes that one's logits. The products round differently by batch, so with cutting a prompt's
+    /// logits can differ in their last bits with what other sessions kept: the model then does not claim
+    /// determinism (`Capabilities::deterministic`), unless the batch size is 1.
+    pub fn with_cut_kv_cache(mut self, cut: bool) -> Self {
+        self.cut_kv_cache = cut;
         self
     }
 
@@ -211,6 +230,7 @@ impl CandleBuilder {
                 bos,
                 context_size,
                 batch_size: self.batch_size,
+                cut_kv_cache: self.cut_kv_cache && self.reuse_kv_cache,
                 device: self.device,
                 name: format!("candle:{name}"),
                 model_path: self.model,
@@ -263,6 +283,8 @@ pub(crate) struct Shared {
     pub(crate) bos: Option<u32>,
     pub(crate) context_size: usize,
     pub(crate) batch_size: usize,
+    /// Sessions cut a kept sequence's KV cache to the longest common prefix ([`CandleBuilder::with_cut_kv_cache`]).
+    pub(crate) cut_kv_cache: bool,
     pub(crate) device: Device,
     pub(crate) name: String,
     pub(crate) model_path: PathBuf,
@@ -342,7 +364,7 @@ impl TokenModel for CandleModel {
     fn capabilities(&self) -> Capabilities {
         Capabilities::default()
             .with_logprobs(true)
-            .with_deterministic(true)
+            .with_deterministic(!self.inner.cut_kv_cache || self.inner.batch_size == 1)
     }
 
     fn vocabulary(&self) -> &Arc<Vocabulary> {

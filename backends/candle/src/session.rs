@@ -8,9 +8,10 @@
 //! The turns of one AmbRes dialogue extend each other (the previous prompt, the reply, the next user
 //! message), so turn 2 continues from turn 1's generation. Comparison is on token ids, so a continued
 //! sequence is exactly what a fresh evaluation computes (up to the summation order of batched evaluation).
-//! This crate's llama module can cut its cache back: it keeps the longest common prefix less the prompt's
-//! last token, as llama.cpp keeps its context, so both evaluate the same positions in the same batches
-//! (a reply that the next prompt tokenizes differently is cut where the tokens part).
+//! With `CandleBuilder::with_cut_kv_cache`, this crate's llama and Gemma 3 modules cut their caches back
+//! instead: a session keeps the longest common prefix less the prompt's last token, as llama.cpp keeps its
+//! context, so both evaluate the same positions in the same batches (a reply that the next prompt
+//! tokenizes differently is cut where the tokens part).
 
 use std::sync::Arc;
 
@@ -66,7 +67,7 @@ impl CandleSession {
             )));
         }
         let items: Vec<Item> = prompt.iter().map(|&t| Item::Token(t)).collect();
-        let taken = if shared.pristine.can_truncate() {
+        let taken = if shared.cut_kv_cache && shared.pristine.can_truncate() {
             shared
                 .snapshots
                 .take_longest_common_prefix(&items)

@@ -75,17 +75,19 @@ impl TextWeights {
         })
     }
 
-    /// Whether [`TextWeights::truncate`] can cut the KV cache back (this crate's llama module);
-    /// candle-transformers' modules can only continue theirs or start over.
+    /// Whether [`TextWeights::truncate`] can cut the KV cache back (this crate's llama and Gemma 3
+    /// modules); candle-transformers' modules can only continue theirs or start over.
     pub(crate) fn can_truncate(&self) -> bool {
-        matches!(self, TextWeights::Llama(_))
+        matches!(self, TextWeights::Llama(_) | TextWeights::Gemma3(_))
     }
 
     /// Keeps the first `positions` positions of the KV cache, where [`TextWeights::can_truncate`]; a
     /// no-op elsewhere.
     pub(crate) fn truncate(&mut self, positions: usize) {
-        if let TextWeights::Llama(m) = self {
-            m.truncate(positions);
+        match self {
+            TextWeights::Llama(m) => m.truncate(positions),
+            TextWeights::Gemma3(m) => m.truncate(positions),
+            _ => {}
         }
     }
 

@@ -23,40 +23,51 @@ const TOKENIZER: &str = "tokenizers/gemma3/tokenizer.json";
 /// One candle model per test process (loading is the slow part).
 fn candle() -> Option<CandleModel> {
     static MODEL: OnceLock<CandleModel> = OnceLock::new();
-    let (model, tokenizer) = (
-        ambres_test_support::fixture(GEMMA3)?,
-        ambres_test_support::fixture(TOKENIZER)?,
-    );
-    Some(
-        MODEL
-            .get_or_init(|| {
-                CandleBuilder::new(model)
-                    .with_tokenizer(tokenizer)
-                    .build()
-                    .expect("Gemma 3 loads with candle")
-            })
-            .clone(),
-    )
+    fixtures()?;
+    Some(MODEL.get_or_init(|| new_candle().unwrap()).clone())
 }
 
 /// The same file through llama.cpp, with its built-in `gemma` template (the GGUF has none), which renders
 /// what the Hugging Face template renders for these conversations.
 fn llama() -> Option<LlamaCppModel> {
     static MODEL: OnceLock<LlamaCppModel> = OnceLock::new();
-    let model = ambres_test_support::fixture(GEMMA3)?;
+    fixtures()?;
+    Some(MODEL.get_or_init(|| new_llama().unwrap()).clone())
+}
+
+/// The model and tokenizer files, when present.
+fn fixtures() -> Option<(std::path::PathBuf, std::path::PathBuf)> {
+    Some((
+        ambres_test_support::fixture(GEMMA3)?,
+        ambres_test_support::fixture(TOKENIZER)?,
+    ))
+}
+
+/// A candle model of its own (what its cache keeps depends on this test only), cutting kept sequences
+/// as llama.cpp does, so that both evaluate the same positions in the same batches.
+fn new_candle() -> Option<CandleModel> {
+    let (model, tokenizer) = fixtures()?;
     Some(
-        MODEL
-            .get_or_init(|| {
-                LlamaCppBuilder::new(model)
-                    .with_chat_template("gemma")
-                    .with_threads(1)
-                    .with_context_size(1024)
-                    .with_kv_cache(KvCache::F32)
-                    .with_flash_attention(FlashAttention::Disabled)
-                    .build()
-                    .expect("Gemma 3 loads with llama.cpp")
-            })
-            .clone(),
+        CandleBuilder::new(model)
+            .with_tokenizer(tokenizer)
+            .with_cut_kv_cache(true)
+            .build()
+            .expect("Gemma 3 loads with candle"),
+    )
+}
+
+/// A llama.cpp model of its own, as [`llama`]'s.
+fn new_llama() -> Option<LlamaCppModel> {
+    let (model, _) = fixtures()?;
+    Some(
+        LlamaCppBuilder::new(model)
+            .with_chat_template("gemma")
+            .with_threads(1)
+            .with_context_size(1024)
+            .with_kv_cache(KvCache::F32)
+            .with_flash_attention(FlashAttention::Disabled)
+            .build()
+            .expect("Gemma 3 loads with llama.cpp"),
     )
 }
 
@@ -270,10 +281,13 @@ fn logits_match_llama_cpp_on_an_f32_copy() {
 
 /// Parity with llama.cpp on the same file over three of the 50 tasks (three scenes and templates):
 /// greedy turns 1 and 2 (turn 2 on candle's turn-1 reply, so both see one prompt), and the first-step
-/// logits' top-1, top-10 sets and largest difference. Prints the figures and checks the robust ones.
+/// logits' top-1, top-10 sets and largest difference. Prints the figures and checks the robust ones; where
+/// both backends run ggml's arithmetic ([`common::same_arithmetic`]), every figure must be exact. Models of
+/// their own, so that both caches keep what this test evaluated, in the same order: then both evaluate
+/// the same positions in the same batches.
 #[test]
 fn greedy_turns_and_first_step_logits_against_llama_cpp() {
-    let Some((candle, llama)) = both() else {
+    let (Some(candle), Some(llama)) = (new_candle(), new_llama()) else {
         return;
     };
     let tasks: Vec<(String, String)> = tabletop::tasks().into_iter().step_by(22).collect();
@@ -324,6 +338,15 @@ fn greedy_turns_and_first_step_logits_against_llama_cpp() {
     );
     // Measured: 2/3, top-1 3/3, 1.30 (candle against itself, batch 512 against batch 1: up to 1.05).
     // candle-transformers' own Gemma 3 module (SiLU gate) gave a 9.0 difference and another top-1.
+    if common::same_arithmetic() {
+        // Measured with the attention, the K-quant products and the last layer's single row as ggml's:
+        // 0, 3/3 (and 50/50 tasks in the bench's parity mode).
+        assert_eq!(
+            worst, 0.0,
+            "every float operation is ggml's: the logits are the same"
+        );
+        assert_eq!(same, 3, "identical greedy turns 1 and 2");
+    }
     assert_eq!(top1, 3, "the first greedy token agrees on every task");
     assert!(worst < 2.0, "first-step logits differ by {worst}");
     assert!(same1 >= 2, "turn 1 agrees on {same1} of 3 tasks");

@@ -27,6 +27,7 @@ fn candle() -> Option<CandleModel> {
             .get_or_init(|| {
                 CandleBuilder::new(path)
                     .with_chat_template(LLAMA_CPP_CHATML)
+                    .with_cut_kv_cache(true)
                     .build()
                     .unwrap()
             })
@@ -154,7 +155,7 @@ fn first_step_logits_match_llama_cpp() {
     ))];
     let diff = first_step_difference(&turn1);
     eprintln!("largest first-step logit difference candle vs llama.cpp: {diff}");
-    if same_arithmetic() {
+    if common::same_arithmetic() {
         assert_eq!(
             diff, 0.0,
             "every float operation is ggml's: the logits are the same"
@@ -162,26 +163,6 @@ fn first_step_logits_match_llama_cpp() {
     } else {
         assert!(diff < 1.0, "logits differ by {diff}");
     }
-}
-
-/// Whether candle's llama module and the linked llama.cpp compute the same arithmetic on this machine: the
-/// CPU has AVX2, FMA and F16C (candle's ports of ggml's vector code run) and llama.cpp was built to use
-/// AVX2 and FMA. Elsewhere the scalar paths agree with ggml's only within a few ulps, which the 8-bit
-/// rounding of activations amplifies.
-fn same_arithmetic() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let cpu = is_x86_feature_detected!("avx2")
-            && is_x86_feature_detected!("fma")
-            && is_x86_feature_detected!("f16c");
-        // SAFETY: plain queries of how ggml was built.
-        let built = unsafe {
-            llama_cpp_sys_2::ggml_cpu_has_avx2() != 0 && llama_cpp_sys_2::ggml_cpu_has_fma() != 0
-        };
-        cpu && built
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
 }
 
 /// Asserts that two logit vectors are equal bit for bit.
@@ -201,6 +182,7 @@ fn sessions_keep_the_prefix_llama_cpp_keeps_and_compute_its_logits() {
     // Models of their own: the shared ones' caches hold what other tests evaluated.
     let candle = CandleBuilder::new(path.clone())
         .with_chat_template(LLAMA_CPP_CHATML)
+        .with_cut_kv_cache(true)
         .build()
         .unwrap();
     let llama = LlamaCppBuilder::new(path)
@@ -210,7 +192,7 @@ fn sessions_keep_the_prefix_llama_cpp_keeps_and_compute_its_logits() {
         .with_flash_attention(FlashAttention::Disabled)
         .build()
         .unwrap();
-    let same = same_arithmetic();
+    let same = common::same_arithmetic();
     let (scene, task) = ambres_test_support::tabletop::tasks().swap_remove(7);
     let turn1 = vec![ambres_test_support::tabletop::first_message(&scene, &task)];
     // A fresh prompt (one batch), then the same prompt again: both keep all but its last token and
@@ -359,7 +341,7 @@ fn greedy_ambres_turns_match_llama_cpp_on_a_subset() {
             va["task_ambiguous"], vb["task_ambiguous"],
             "turn 2 of {task:?}"
         );
-        if same_arithmetic() {
+        if common::same_arithmetic() {
             assert_eq!(
                 a.text(),
                 b.text(),

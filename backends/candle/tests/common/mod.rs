@@ -93,3 +93,23 @@ pub fn largest_step_difference<A: TokenModel, B: TokenModel>(
     }
     (worst, spread)
 }
+
+/// Whether candle's ports of ggml's CPU arithmetic and the linked llama.cpp compute the same on this
+/// machine: the CPU has AVX2, FMA and F16C (candle's ports run) and llama.cpp was built to use AVX2 and FMA.
+/// Elsewhere candle's scalar paths agree with ggml's only within a few ulps, which the 8-bit rounding of
+/// activations amplifies.
+pub fn same_arithmetic() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let cpu = is_x86_feature_detected!("avx2")
+            && is_x86_feature_detected!("fma")
+            && is_x86_feature_detected!("f16c");
+        // SAFETY: plain queries of how ggml was built.
+        let built = unsafe {
+            llama_cpp_sys_2::ggml_cpu_has_avx2() != 0 && llama_cpp_sys_2::ggml_cpu_has_fma() != 0
+        };
+        cpu && built
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
