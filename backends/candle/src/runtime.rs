@@ -95,17 +95,7 @@ impl<S: Clone> Snapshots<S> {
         &self,
         prompt: &[PrefixItem],
     ) -> Option<(PrefixReuse, Snapshot<S>)> {
-        let mut kept = self.kept.lock().ok()?;
-        let mut best: Option<(usize, PrefixReuse)> = None;
-        for (i, snapshot) in kept.iter().enumerate() {
-            if let Some(plan) = PrefixReuse::continuing(&snapshot.items, prompt)
-                && best.is_none_or(|(_, b)| plan.keep() > b.keep())
-            {
-                best = Some((i, plan));
-            }
-        }
-        let (i, plan) = best?;
-        Some((plan, kept.remove(i)))
+        self.take_best(|kept| PrefixReuse::continuing(kept, prompt))
     }
 
     /// Takes out the kept sequence that shares the longest prefix with `prompt`, the most recent among
@@ -118,17 +108,27 @@ impl<S: Clone> Snapshots<S> {
         &self,
         prompt: &[PrefixItem],
     ) -> Option<(PrefixReuse, Snapshot<S>)> {
+        self.take_best(|kept| Some(PrefixReuse::plan(kept, prompt)).filter(|p| p.keep() > 0))
+    }
+
+    /// The kept sequence whose `plan` keeps the most, the most recent among equals. A sequence the
+    /// session will cut (keeping less than all of it) stays kept for the dialogue it came from (a clone is
+    /// cheap, and the cut copies on write); one it continues whole is taken out, the session keeps its
+    /// extension.
+    fn take_best(
+        &self,
+        plan: impl Fn(&[PrefixItem]) -> Option<PrefixReuse>,
+    ) -> Option<(PrefixReuse, Snapshot<S>)> {
         let mut kept = self.kept.lock().ok()?;
         let mut best: Option<(usize, PrefixReuse)> = None;
         for (i, snapshot) in kept.iter().enumerate() {
-            let plan = PrefixReuse::plan(&snapshot.items, prompt);
-            if plan.keep() > 0 && best.is_none_or(|(_, b)| plan.keep() > b.keep()) {
-                best = Some((i, plan));
+            if let Some(p) = plan(&snapshot.items)
+                && best.is_none_or(|(_, b)| p.keep() > b.keep())
+            {
+                best = Some((i, p));
             }
         }
         let (i, plan) = best?;
-        // A sequence the session cuts stays kept for the dialogue it came from (a clone is cheap, and
-        // the cut copies on write); one it continues whole is taken out, the session keeps its extension.
         if plan.keep() < kept[i].items.len() {
             return Some((plan, kept[i].clone()));
         }
